@@ -1,0 +1,34 @@
+"""Shared test fixtures: the read-only real data next to the checkout (``../shared/data``).
+
+The data is never copied into the repository; tests that need it skip when it is absent.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def require_file(relative: str | Path) -> Path:
+    """Path of ``SHARED_DATA / relative``, or ``pytest.skip`` naming the missing file."""
+    path = SHARED_DATA / relative
+    if not path.is_file():
+        pytest.skip(f"real-data file not available: {path} (shared data lives in ../shared/data)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """Root of the shared real data; skips the test when the folder is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"shared data folder not available: {SHARED_DATA}")
+    return SHARED_DATA
+
+
+@pytest.fixture
+def shared_file(shared_data):
+    """``shared_file("cmu_mocap_walk/35_01.amc")`` -> Path, skipping if that file is missing."""
+    return require_file

@@ -1,0 +1,146 @@
+"""Kernels of the GPDM: RBF (observation and dynamics), linear, and linear + RBF.
+
+Each kernel stores its hyperparameters as one unconstrained ``log_params`` vector in the
+original code's storage order and only writes its covariance. ``noise`` is the ``1/beta``
+term that :meth:`Kernel.matrix` adds to the diagonal.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .constraints import LOG_LOWER, LOG_UPPER, positive, to_log
+
+
+def squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Pairwise ``|a_i - b_j|^2`` for ``a (..., M, d)``, ``b (..., N, d)``; clamped at zero."""
+    sq = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(-2) - 2.0 * a @ b.transpose(-1, -2)
+    return sq.clamp_min(0.0)
+
+
+class Kernel(nn.Module):
+    """Shared base: ``log_params`` storage, the ``1/theta`` prior, and the noisy Gram matrix."""
+
+    names: tuple[str, ...] = ()
+    #: default initial values (the original code's), same order as ``names``
+    defaults: tuple[float, ...] = ()
+
+    def __init__(self, params=None, *, fixed: tuple[str, ...] = (), dtype=torch.float64, device=None):
+        super().__init__()
+        values = self.defaults if params is None else params
+        log_params = to_log(values, name=f"{type(self).__name__} parameters", dtype=dtype, device=device)
+        if log_params.numel() != len(self.names):
+            raise ValueError(
+                f"{type(self).__name__} takes {len(self.names)} parameters {self.names}, got {log_params.numel()}"
+            )
+        unknown = set(fixed) - set(self.names)
+        if unknown:
+            raise ValueError(f"cannot fix unknown parameters {sorted(unknown)}; {type(self).__name__} has {self.names}")
+        self.log_params = nn.Parameter(log_params)
+        self.fixed = tuple(fixed)
+        if fixed:
+            # Fixed entries keep a zero gradient, so every optimiser leaves them where they are.
+            free = torch.tensor([n not in fixed for n in self.names], dtype=dtype, device=device)
+            self.register_buffer("free_mask", free, persistent=False)
+            self.log_params.register_hook(lambda grad: grad * self.free_mask)
+
+    @property
+    def params(self) -> torch.Tensor:
+        """Clamped positive values ``(P,)``, in storage order."""
+        return positive(self.log_params)
+
+    def value(self, name: str) -> torch.Tensor:
+        return self.params[self.names.index(name)]
+
+    @property
+    def noise(self) -> torch.Tensor:
+        """Diagonal noise variance ``1 / beta``."""
+        return 1.0 / self.params[-1]
+
+    def cross(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """Noise-free covariance ``(..., M, N)`` between ``a (..., M, d)`` and ``b (..., N, d)``."""
+        raise NotImplementedError
+
+    def diag(self, a: torch.Tensor) -> torch.Tensor:
+        """Noise-free prior variance ``k(a_i, a_i)``, shape ``(..., M)``."""
+        raise NotImplementedError
+
+    def matrix(self, a: torch.Tensor) -> torch.Tensor:
+        """Training Gram matrix ``(N, N)`` with the noise on its diagonal."""
+        gram = self.cross(a, a)
+        # In place on a fresh product: nothing saved for backward depends on its values.
+        gram.diagonal(dim1=-2, dim2=-1).add_(self.noise)
+        return gram
+
+    def log_prior(self, *, boxed: bool = False) -> torch.Tensor:
+        """The original's ``-sum ln theta`` (1/theta priors on the unclamped log values).
+
+        ``boxed=True`` applies it to the clamped values instead: identical inside
+        ``[1e-6, 1e6]``, flat outside, so an optimiser is not drawn off to ``ln theta -> -inf``
+        where the kernel no longer changes but the unclamped prior keeps growing."""
+        log_params = self.log_params.clamp(LOG_LOWER, LOG_UPPER) if boxed else self.log_params
+        return -log_params.sum()
+
+    @torch.no_grad()
+    def project_to_box(self) -> None:
+        """Clamp the stored log values into ``[ln 1e-6, ln 1e6]`` (no change to the kernel)."""
+        self.log_params.clamp_(LOG_LOWER, LOG_UPPER)
+
+
+class RBFKernel(Kernel):
+    """``amp * exp(-gamma/2 |a - b|^2)``; parameters ``[gamma, amp, beta]``."""
+
+    names = ("gamma", "amp", "beta")
+    defaults = (1.0, 1.0, math.e)
+
+    def cross(self, a, b):
+        gamma, amp, _ = self.params
+        return amp * torch.exp(-0.5 * gamma * squared_distances(a, b))
+
+    def diag(self, a):
+        return self.params[1].expand(a.shape[:-1])
+
+
+class LinearKernel(Kernel):
+    """``lin * a . b``; parameters ``[lin, beta]``."""
+
+    names = ("lin", "beta")
+    defaults = (0.9, math.e)
+
+    def cross(self, a, b):
+        return self.params[0] * (a @ b.transpose(-1, -2))
+
+    def diag(self, a):
+        return self.params[0] * (a * a).sum(-1)
+
+
+class LinearRBFKernel(Kernel):
+    """``lin * a . b + amp * exp(-gamma/2 |a - b|^2)``; parameters ``[lin, gamma, amp, beta]``
+    (the original's storage order: the paper's alpha_1 is ``amp``, stored third)."""
+
+    names = ("lin", "gamma", "amp", "beta")
+    defaults = (0.9, 1.0, 0.1, math.e)
+
+    def cross(self, a, b):
+        lin, gamma, amp, _ = self.params
+        return lin * (a @ b.transpose(-1, -2)) + amp * torch.exp(-0.5 * gamma * squared_distances(a, b))
+
+    def diag(self, a):
+        lin, _, amp, _ = self.params
+        return lin * (a * a).sum(-1) + amp
+
+
+#: dynamics kernels by user-facing name and by the original code's ``modelType(3)``
+DYNAMICS_KERNELS = {"rbf": RBFKernel, "linear": LinearKernel, "linear+rbf": LinearRBFKernel}
+WANG_KERNEL_CODES = {1: "rbf", 2: "linear", 5: "linear+rbf"}
+
+
+def dynamics_kernel(name: str, params=None, *, dtype=torch.float64, device=None) -> Kernel:
+    """Build a dynamics kernel by name (``"linear+rbf"``, ``"rbf"``, ``"linear"``)."""
+    key = name.lower().replace(" ", "")
+    if key not in DYNAMICS_KERNELS:
+        raise ValueError(f"unknown dynamics kernel {name!r}; choose one of {sorted(DYNAMICS_KERNELS)}")
+    return DYNAMICS_KERNELS[key](params, dtype=dtype, device=device)

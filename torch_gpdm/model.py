@@ -1,0 +1,339 @@
+"""The GPDM module and its exact objective (``docs/gpdm-objective.md`` in shared/).
+
+Rows are frames, columns are dimensions. ``Y (N, D)`` holds all sequences stacked and
+mean-subtracted; ``X (N, q)`` the latent positions in the same row order.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .constraints import to_log
+from .dynamics import (
+    WANG_INPUT_CODES,
+    WANG_OUTPUT_CODES,
+    DynamicsIndex,
+    DynamicsSpec,
+    segment_starts,
+)
+from .kernels import WANG_KERNEL_CODES, Kernel, RBFKernel, dynamics_kernel
+from .linalg import gaussian_data_term, safe_cholesky
+
+#: kappa^2, the variance of the prior on each weight w_d
+W_PRIOR_VARIANCE = 1e6
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def resolve_balance(balance, data_dim: int, latent_dim: int) -> float:
+    """``lambda`` from ``1.0``, ``"auto"`` (B-GPDM: ``D / q``) or any positive float."""
+    if isinstance(balance, str):
+        if balance.lower() != "auto":
+            raise ValueError(f"balance must be a positive number or 'auto', got {balance!r}")
+        return data_dim / latent_dim
+    value = float(balance)
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"balance must be a positive finite number, got {balance!r}")
+    return value
+
+
+def _as_sequences(data, dtype, device) -> tuple[list[torch.Tensor], torch.dtype, torch.device]:
+    """Sequences ``[(T_i, D)]`` from an array, a tensor, a list of them or a MotionData."""
+    if hasattr(data, "sequences"):
+        data = data.sequences
+    if isinstance(data, (torch.Tensor, np.ndarray)) or (
+        isinstance(data, Sequence) and len(data) > 0 and not hasattr(data[0], "shape")
+    ):
+        data = [data]
+    if len(data) == 0:
+        raise ValueError("no data: give Y as an (N, D) array or a list of (T_i, D) sequences")
+    first = data[0]
+    if dtype is None:
+        dtype = first.dtype if isinstance(first, torch.Tensor) and first.is_floating_point() else torch.float64
+    if device is None:
+        device = first.device if isinstance(first, torch.Tensor) else torch.device("cpu")
+    sequences = []
+    for i, seq in enumerate(data):
+        tensor = torch.as_tensor(np.asarray(seq) if not isinstance(seq, torch.Tensor) else seq)
+        tensor = tensor.to(dtype=dtype, device=device)
+        if tensor.ndim != 2 or tensor.shape[0] == 0 or tensor.shape[1] == 0:
+            raise ValueError(f"sequence {i} must be a non-empty (T, D) array, got shape {tuple(tensor.shape)}")
+        if not torch.isfinite(tensor).all():
+            bad = (~torch.isfinite(tensor)).any(dim=1).nonzero().flatten().tolist()
+            raise ValueError(
+                f"sequence {i} has NaN/inf in {len(bad)} frames (first: {bad[:5]}); choose a gap policy "
+                "when loading (gaps='split' or 'interpolate') or remove those frames"
+            )
+        sequences.append(tensor)
+    dims = {seq.shape[1] for seq in sequences}
+    if len(dims) != 1:
+        raise ValueError(f"all sequences must have the same number of columns, got {sorted(dims)}")
+    return sequences, dtype, device
+
+
+def pca_latents(centered: torch.Tensor, latent_dim: int) -> torch.Tensor:
+    """Whitened PCA ``X = Y U_q diag(1/sqrt(eig_q))`` of mean-subtracted ``Y (N, D)`` (the
+    original's initialisation; eigenvalues of the unbiased covariance)."""
+    n = centered.shape[0]
+    covariance = centered.T @ centered / max(n - 1, 1)
+    eigenvalues, eigenvectors = torch.linalg.eigh(covariance)
+    order = torch.argsort(eigenvalues, descending=True)[:latent_dim]
+    scale = eigenvalues[order].clamp_min(torch.finfo(centered.dtype).eps * eigenvalues.max())
+    basis = eigenvectors[:, order]
+    # eigh's signs are arbitrary: make each component's largest loading positive, for repeatability.
+    signs = torch.sign(basis.gather(0, basis.abs().argmax(0, keepdim=True))).squeeze(0)
+    return centered @ (basis * signs) / scale.sqrt()
+
+
+class GPDM(nn.Module):
+    """Gaussian Process Dynamical Model (Wang, Fleet & Hertzmann, TPAMI 2008).
+
+    Args:
+        Y: observations, an ``(N, D)`` array/tensor, a list of ``(T_i, D)`` sequences of
+            different lengths, or a ``MotionData``.
+        latent_dim: ``q``, the latent dimension (must be < D).
+        order: 1 (``u_t = x_{t-1}``) or 2 (``u_t = [x_{t-1}, x_{t-2}]``).
+        output: ``"velocity"`` (``v_t = x_t - x_{t-1}``) or ``"position"``.
+        kernel: dynamics kernel, ``"linear+rbf"``, ``"rbf"`` or ``"linear"``.
+        inputs: ``"stacked"`` or ``"difference"`` (``[x_{t-1}, x_{t-1}-x_{t-2}]``; order 2 only).
+        X: initial latents ``(N, q)``; default whitened PCA.
+        theta, thetad, w: initial hyperparameters in the original's storage order; default
+            the original's ``[1, 1, e]``, ``[0.9, 1, 0.1, e]`` (linear+RBF) and ``w = 1``.
+        center: subtract column means (kept in ``mean`` and added back on prediction).
+        channels: optional names of the D columns, kept in checkpoints.
+        dtype, device: default float64 (or a float tensor's dtype) on the data's device.
+
+    Parameters (all positive ones stored as logs): ``X``, ``obs_kernel.log_params``
+    (``[gamma, amp, beta]``, amp fixed at 1 as in the original), ``dyn_kernel.log_params``,
+    ``log_w``. Buffers: ``Y`` (centered), ``mean``, ``lengths``.
+    """
+
+    def __init__(
+        self,
+        Y,
+        latent_dim: int = 3,
+        *,
+        order: int = 2,
+        output: str = "velocity",
+        kernel: str = "linear+rbf",
+        inputs: str = "stacked",
+        X=None,
+        theta=None,
+        thetad=None,
+        w=None,
+        center: bool = True,
+        mean=None,
+        channels: Sequence[str] | None = None,
+        dtype: torch.dtype | None = None,
+        device=None,
+    ):
+        super().__init__()
+        sequences, dtype, device = _as_sequences(Y, dtype, device)
+        stacked = torch.cat(sequences, dim=0)
+        n_frames, data_dim = stacked.shape
+        latent_dim = int(latent_dim) if X is None else int(np.shape(X)[-1])
+        if not 1 <= latent_dim < data_dim:
+            raise ValueError(
+                f"latent dimension must be at least 1 and below the data dimension D={data_dim}, got {latent_dim}"
+            )
+        self.spec = DynamicsSpec(order=order, output=output, inputs=inputs)
+        self.kernel_name = kernel.lower().replace(" ", "")
+        lengths = [seq.shape[0] for seq in sequences]
+        self.index = DynamicsIndex.build(lengths, order, device=device)
+
+        if mean is None:
+            mean = stacked.mean(dim=0) if center else torch.zeros(data_dim, dtype=dtype, device=device)
+        else:
+            mean = torch.as_tensor(np.asarray(mean, dtype=np.float64)).reshape(-1).to(dtype=dtype, device=device)
+            if mean.numel() != data_dim:
+                raise ValueError(f"mean must have D={data_dim} entries, got {mean.numel()}")
+        # center=False means Y is already mean-subtracted (the original's storage); mean is kept.
+        centered = stacked - mean if center else stacked
+        spread = centered.std(dim=0) if n_frames > 1 else torch.zeros(data_dim, dtype=dtype, device=device)
+        constant = (spread <= 1e-12 * (1.0 + mean.abs())).nonzero().flatten().tolist()
+        if constant:
+            names = [channels[i] for i in constant] if channels else constant
+            warnings.warn(
+                f"{len(constant)} constant data columns carry no information and only slow the fit: {names}",
+                UserWarning,
+                stacklevel=2,
+            )
+        self.register_buffer("Y", centered)
+        self.register_buffer("mean", mean)
+        self.register_buffer("lengths", torch.tensor(lengths, dtype=torch.long, device=device))
+        self.channels = list(channels) if channels is not None else None
+        if self.channels is not None and len(self.channels) != data_dim:
+            raise ValueError(f"got {len(self.channels)} channel names for D={data_dim} columns")
+
+        if X is None:
+            X = pca_latents(centered, latent_dim)
+        X = torch.as_tensor(X if isinstance(X, torch.Tensor) else np.asarray(X, dtype=np.float64))
+        X = X.to(dtype=dtype, device=device)
+        if X.shape != (n_frames, latent_dim):
+            raise ValueError(f"X must have shape (N, q) = {(n_frames, latent_dim)}, got {tuple(X.shape)}")
+        if not torch.isfinite(X).all():
+            raise ValueError("initial latent positions X contain NaN or inf")
+        self.X = nn.Parameter(X.clone())
+        self.obs_kernel = RBFKernel(theta, fixed=("amp",), dtype=dtype, device=device)
+        self.dyn_kernel: Kernel = dynamics_kernel(self.kernel_name, thetad, dtype=dtype, device=device)
+        w = torch.ones(data_dim) if w is None else w
+        log_w = to_log(w, name="w", dtype=dtype, device=device)
+        if log_w.numel() != data_dim:
+            raise ValueError(f"w must have D={data_dim} entries, got {log_w.numel()}")
+        self.log_w = nn.Parameter(log_w)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def n_frames(self) -> int:
+        return self.Y.shape[0]
+
+    @property
+    def data_dim(self) -> int:
+        return self.Y.shape[1]
+
+    @property
+    def latent_dim(self) -> int:
+        return self.X.shape[1]
+
+    @property
+    def segments(self) -> list[int]:
+        """0-based first row of each sequence."""
+        return segment_starts(self.lengths.tolist())
+
+    @property
+    def w(self) -> torch.Tensor:
+        """Per-dimension scale weights ``(D,)``."""
+        return torch.exp(self.log_w)
+
+    def hyperparameters(self) -> list[nn.Parameter]:
+        """Kernel log-hyperparameters optimised by gradient (w is set in closed form)."""
+        return [self.obs_kernel.log_params, self.dyn_kernel.log_params]
+
+    # ------------------------------------------------------------- objective
+    def dynamics_pairs(self, latents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Dynamics inputs ``U (Np, order*q)`` and outputs ``V (Np, q)``."""
+        return self.index.pairs(self.X if latents is None else latents, self.spec)
+
+    def log_posterior_terms(self, balance=1.0, *, boxed_priors: bool = False) -> dict[str, torch.Tensor]:
+        """The objective's parts: ``L_Y`` (observation GP with w and theta priors), ``L_dyn``
+        (dynamics GP with the initial-state priors, not balanced), ``thetad_prior``,
+        and ``objective = -(L_Y + lambda L_dyn + thetad_prior)``.
+
+        ``boxed_priors`` (used while fitting) applies the 1/theta priors to the clamped
+        hyperparameters; inside ``[1e-6, 1e6]`` the value is the same."""
+        lam = resolve_balance(balance, self.data_dim, self.latent_dim)
+        X, Y = self.X, self.Y
+        n, d, q = self.n_frames, self.data_dim, self.latent_dim
+        w = self.w
+
+        k_y = self.obs_kernel.matrix(X)
+        factor_y = safe_cholesky(k_y.detach(), what="observation kernel K_Y")
+        log_lik_y = -0.5 * d * n * LOG_2PI - gaussian_data_term(k_y, Y * w, factor_y)
+        log_lik_y = log_lik_y + n * self.log_w.sum() + self.obs_kernel.log_prior(boxed=boxed_priors)
+        log_lik_y = log_lik_y + d * math.log(2.0) - 0.5 * d * math.log(2.0 * math.pi * W_PRIOR_VARIANCE)
+        log_lik_y = log_lik_y - 0.5 / W_PRIOR_VARIANCE * (w * w).sum()
+
+        inputs, outputs = self.dynamics_pairs()
+        k_x = self.dyn_kernel.matrix(inputs)
+        factor_x = safe_cholesky(k_x.detach(), what="dynamics kernel K_X")
+        n_pairs, n_seq = outputs.shape[0], self.lengths.numel()
+        log_lik_dyn = -0.5 * q * n_pairs * LOG_2PI - gaussian_data_term(k_x, outputs, factor_x)
+        first = X[self.index.starts]
+        log_lik_dyn = log_lik_dyn - 0.5 * n_seq * q * LOG_2PI - 0.5 * (first * first).sum()
+        if self.spec.order == 2:
+            step = X[self.index.starts + 1] - first
+            log_lik_dyn = log_lik_dyn - 0.5 * n_seq * q * LOG_2PI - 0.5 * (step * step).sum()
+        thetad_prior = self.dyn_kernel.log_prior(boxed=boxed_priors)
+        objective = -(log_lik_y + lam * log_lik_dyn + thetad_prior)
+        return {"L_Y": log_lik_y, "L_dyn": log_lik_dyn, "thetad_prior": thetad_prior, "objective": objective}
+
+    def neg_log_posterior(self, balance=1.0, *, boxed_priors: bool = False) -> torch.Tensor:
+        """The GPDM objective ``-(L_Y + L_X)`` as a scalar tensor (differentiable)."""
+        return self.log_posterior_terms(balance, boxed_priors=boxed_priors)["objective"]
+
+    forward = neg_log_posterior
+
+    @torch.no_grad()
+    def update_w(self) -> torch.Tensor:
+        """Set each weight in closed form, ``w_d^2 = N / (y_d' K_Y^-1 y_d + 1/kappa^2)``; returns w."""
+        factor = safe_cholesky(self.obs_kernel.matrix(self.X), what="observation kernel K_Y")
+        quad = (self.Y * torch.cholesky_solve(self.Y, factor)).sum(dim=0)
+        w_sq = self.n_frames / (quad + 1.0 / W_PRIOR_VARIANCE)
+        self.log_w.copy_(0.5 * torch.log(w_sq))
+        return self.w
+
+    # ---------------------------------------------------- the original's arrays
+    @property
+    def wang_model_type(self) -> tuple[int, int, int]:
+        first = {(2, "stacked"): 0, (2, "difference"): 1, (1, "stacked"): 2}[(self.spec.order, self.spec.inputs)]
+        second = 1 if self.spec.output == "velocity" else 0
+        third = {name: code for code, name in WANG_KERNEL_CODES.items()}[self.kernel_name]
+        return first, second, third
+
+    @classmethod
+    def from_wang(cls, Y, X, theta, thetad, w, segments, model_type, *, mean=None, dtype=torch.float64, device=None):
+        """A model from arrays stored as the original MATLAB code stores them.
+
+        ``Y (N, D)`` already mean-subtracted, ``X (N, q)``, ``theta (3,)``, ``thetad``,
+        ``w (D,)``, ``segments`` the 1-based first row of each sequence, ``model_type`` the
+        original triple such as ``(0, 1, 5)`` (second order, velocity output, linear+RBF)."""
+        code = [int(round(float(c))) for c in np.asarray(model_type, dtype=np.float64).ravel()]
+        if len(code) != 3:
+            raise ValueError(f"model_type must be a triple like (0, 1, 5), got {code}")
+        if code[0] not in WANG_INPUT_CODES or code[1] not in WANG_OUTPUT_CODES or code[2] not in WANG_KERNEL_CODES:
+            raise ValueError(
+                f"unsupported model_type {tuple(code)}: inputs {sorted(WANG_INPUT_CODES)}, "
+                f"outputs {sorted(WANG_OUTPUT_CODES)}, kernels {sorted(WANG_KERNEL_CODES)}"
+            )
+        order, inputs = WANG_INPUT_CODES[code[0]]
+        Y = np.asarray(Y, dtype=np.float64)
+        if Y.ndim != 2:
+            raise ValueError(f"Y must be (N, D), got shape {Y.shape}")
+        starts = [int(round(float(s))) - 1 for s in np.asarray(segments, dtype=np.float64).ravel()]
+        if not starts or starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:])) or starts[-1] >= len(Y):
+            raise ValueError(f"segments must be increasing 1-based row numbers starting at 1, got {[s + 1 for s in starts]}")
+        bounds = starts + [len(Y)]
+        sequences = [Y[a:b] for a, b in zip(bounds, bounds[1:])]
+        return cls(
+            sequences,
+            order=order,
+            output=WANG_OUTPUT_CODES[code[1]],
+            kernel=WANG_KERNEL_CODES[code[2]],
+            inputs=inputs,
+            X=np.asarray(X, dtype=np.float64),
+            theta=np.asarray(theta, dtype=np.float64).ravel(),
+            thetad=np.asarray(thetad, dtype=np.float64).ravel(),
+            w=np.asarray(w, dtype=np.float64).ravel(),
+            center=False,
+            mean=np.zeros(Y.shape[1]) if mean is None else mean,
+            dtype=dtype,
+            device=device,
+        )
+
+    def to_wang(self) -> dict[str, np.ndarray | tuple[int, int, int]]:
+        """The original's arrays: ``Y (N, D)`` (mean-subtracted), ``X (N, q)``, ``theta (1, 3)``,
+        ``thetad (1, P)``, ``w (D, 1)``, ``segments (1, S)`` 1-based, ``model_type`` triple."""
+
+        def arr(t):
+            return t.detach().cpu().to(torch.float64).numpy().copy()
+
+        return {
+            "Y": arr(self.Y),
+            "X": arr(self.X),
+            "theta": arr(torch.exp(self.obs_kernel.log_params)).reshape(1, -1),
+            "thetad": arr(torch.exp(self.dyn_kernel.log_params)).reshape(1, -1),
+            "w": arr(self.w).reshape(-1, 1),
+            "segments": (np.asarray(self.segments, dtype=np.float64) + 1.0).reshape(1, -1),
+            "model_type": self.wang_model_type,
+        }
+
+    def extra_repr(self) -> str:
+        return (
+            f"N={self.n_frames}, D={self.data_dim}, q={self.latent_dim}, sequences={self.lengths.numel()}, "
+            f"order={self.spec.order}, output={self.spec.output}, kernel={self.kernel_name}"
+        )
