@@ -267,6 +267,51 @@ class GPDM(nn.Module):
         self.log_w.copy_(0.5 * torch.log(w_sq))
         return self.w
 
+    # ------------------------------------------------ training, prediction, reuse
+    def fit(self, **options):
+        """Fit in place; returns ``FitResult(model, history)``. See :func:`torch_gpdm.fit.fit`."""
+        from .fit import fit
+
+        return fit(self, **options)
+
+    def motion_prior(self):
+        """A :class:`~torch_gpdm.predict.MotionPrior` (batched one-step predictive) of this model."""
+        from .predict import MotionPrior
+
+        return MotionPrior(self)
+
+    def mean_trajectory(self, steps: int, start=None) -> torch.Tensor:
+        """Mean prediction of ``steps`` new latent states ``(steps, q)``; default start: the end of
+        the training data."""
+        from .predict import mean_trajectory
+
+        return mean_trajectory(self, steps, start=start)
+
+    def simulate(self, steps: int, *, start=None, samples: int | None = 1, generator=None) -> torch.Tensor:
+        """Stochastic latent trajectories ``(samples, steps, q)``; see :func:`torch_gpdm.predict.simulate`."""
+        from .predict import simulate
+
+        return simulate(self, steps, start=start, samples=samples, generator=generator)
+
+    def project(self, latents, *, with_variance: bool = True):
+        """Observation mean and variance ``(..., D)`` in the data's units at ``latents (..., q)``."""
+        from .predict import project
+
+        return project(self, latents, with_variance=with_variance)
+
+    def save(self, path, *, metadata: dict | None = None):
+        """Write a versioned checkpoint atomically; see :mod:`torch_gpdm.checkpoint`."""
+        from .checkpoint import save
+
+        return save(self, path, metadata=metadata)
+
+    @classmethod
+    def load(cls, path, *, map_location=None) -> "GPDM":
+        """Read a checkpoint written by :meth:`save` (no arbitrary unpickling)."""
+        from .checkpoint import load
+
+        return load(path, map_location=map_location)
+
     # ---------------------------------------------------- the original's arrays
     @property
     def wang_model_type(self) -> tuple[int, int, int]:

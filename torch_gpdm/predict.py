@@ -1,0 +1,188 @@
+"""Prediction with a trained GPDM (TPAMI section 5.1): mean trajectories, simulation,
+projection to observation space, and the batched one-step motion prior.
+
+Each predictor factors its training kernel once (detached from the model's graph), so
+many queries cost only cross-kernels and triangular solves. Rebuild a predictor after
+the model changes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .linalg import safe_cholesky
+from .model import GPDM
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+class _ConditionedGP:
+    """A GP conditioned on training inputs ``(N, d)`` and targets ``(N, C)``, for prediction."""
+
+    def __init__(self, kernel, inputs: torch.Tensor, targets: torch.Tensor, *, what: str):
+        with torch.no_grad():
+            self.kernel = kernel
+            self.inputs = inputs.detach()
+            self.factor = safe_cholesky(kernel.matrix(self.inputs), what=what)
+            self.alpha = torch.cholesky_solve(targets.detach(), self.factor)
+            self.noise = kernel.noise.detach()
+
+    def __call__(self, query: torch.Tensor, *, with_variance: bool = True):
+        """Mean ``(..., C)`` and variance ``(...)`` (including the noise) at ``query (..., d)``."""
+        flat = query.reshape(-1, query.shape[-1])
+        cross = self.kernel.cross(flat, self.inputs)  # (M, N)
+        mean = cross @ self.alpha
+        variance = None
+        if with_variance:
+            solved = torch.linalg.solve_triangular(self.factor, cross.T, upper=False)  # (N, M)
+            variance = self.kernel.diag(flat) + self.noise - (solved * solved).sum(0)
+            # Round-off can push a tiny variance below the noise floor; never below it.
+            variance = variance.clamp_min(self.noise).reshape(query.shape[:-1])
+        return mean.reshape(*query.shape[:-1], -1), variance
+
+
+def _check_states(name: str, states: torch.Tensor, latent_dim: int) -> None:
+    if states.shape[-1] != latent_dim:
+        raise ValueError(f"{name} must have last dimension q={latent_dim}, got shape {tuple(states.shape)}")
+    if not torch.isfinite(states).all():
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+class MotionPrior:
+    """The learned dynamics as a motion prior: ``p(x_t | x_{t-1}[, x_{t-2}]) = N(mean, var I)``.
+
+    Built once from a trained model (``model.motion_prior()``); every call is batched over
+    any leading dimensions, e.g. ``(P, q)`` particles.
+    """
+
+    def __init__(self, model: GPDM):
+        self.spec = model.spec
+        self.latent_dim = model.latent_dim
+        inputs, outputs = model.dynamics_pairs()
+        self.gp = _ConditionedGP(model.dyn_kernel, inputs, outputs, what="dynamics kernel K_X")
+        self.dtype, self.device = inputs.dtype, inputs.device
+
+    @property
+    def order(self) -> int:
+        return self.spec.order
+
+    def _as_states(self, name, states):
+        if states is None:
+            return None
+        states = torch.as_tensor(states, dtype=self.dtype, device=self.device)
+        _check_states(name, states, self.latent_dim)
+        return states
+
+    @torch.no_grad()
+    def one_step(self, previous, before=None, *, with_variance: bool = True):
+        """Predictive mean ``(..., q)`` and isotropic variance ``(...)`` of ``x_t``.
+
+        Args:
+            previous: ``x_{t-1}``, shape ``(..., q)``.
+            before: ``x_{t-2}``, shape ``(..., q)``; required for second-order models.
+        """
+        previous = self._as_states("previous", previous)
+        before = self._as_states("before", before)
+        if self.order == 2 and before is None:
+            raise ValueError("this model has second-order dynamics: pass both x_{t-1} and x_{t-2}")
+        inputs = self.spec.make_inputs(previous, before)
+        output_mean, variance = self.gp(inputs, with_variance=with_variance)
+        return self.spec.next_state(previous, output_mean), variance
+
+    def step_log_prob(self, current, previous, before=None) -> torch.Tensor:
+        """``log p(x_t | x_{t-1}[, x_{t-2}])`` for batched states, shape ``(...)``."""
+        current = self._as_states("current", current)
+        mean, variance = self.one_step(previous, before)
+        sq = ((current - mean) ** 2).sum(-1)
+        return -0.5 * (self.latent_dim * (LOG_2PI + torch.log(variance)) + sq / variance)
+
+    def log_prob(self, trajectory) -> torch.Tensor:
+        """Log-density of latent trajectories ``(..., T, q)`` under the one-step prior, given
+        their first ``order`` states: ``sum_t log p(x_t | x_{t-1}[, x_{t-2}])``; shape ``(...)``."""
+        trajectory = self._as_states("trajectory", trajectory)
+        if trajectory.ndim < 2 or trajectory.shape[-2] <= self.order:
+            raise ValueError(
+                f"a trajectory needs more than {self.order} states (..., T, q), got shape {tuple(trajectory.shape)}"
+            )
+        before = trajectory[..., : -2, :] if self.order == 2 else None
+        previous = trajectory[..., self.order - 1 : -1, :]
+        current = trajectory[..., self.order :, :]
+        return self.step_log_prob(current, previous, before).sum(-1)
+
+
+def _start_states(model: GPDM, start) -> torch.Tensor:
+    """``(order, q)`` start states; default: the last ``order`` frames of the last sequence."""
+    order = model.spec.order
+    if start is None:
+        return model.X.detach()[-order:].clone()
+    start = torch.as_tensor(start, dtype=model.X.dtype, device=model.X.device)
+    if start.ndim == 1:
+        start = start.unsqueeze(0)
+    _check_states("start", start, model.latent_dim)
+    if start.shape[-2] < order:
+        raise ValueError(f"order-{order} dynamics need {order} start states (order, q), got shape {tuple(start.shape)}")
+    return start[..., -order:, :]
+
+
+@torch.no_grad()
+def mean_trajectory(model: GPDM, steps: int, start=None) -> torch.Tensor:
+    """Mean prediction: ``steps`` new states ``(steps, q)`` from ``start`` (``(order, q)``,
+    default the end of the training data, so this extrapolates past it)."""
+    return simulate(model, steps, start=start, samples=None)
+
+
+@torch.no_grad()
+def simulate(model: GPDM, steps: int, *, start=None, samples: int | None = 1, generator: torch.Generator | None = None):
+    """Roll the dynamics forward ``steps`` times from ``start (..., order, q)``.
+
+    ``samples=None`` gives the mean prediction ``(steps, q)``; an integer draws that many
+    stochastic trajectories ``(samples, steps, q)``, each step ``x_t ~ N(mean, var I)``,
+    with noise from ``generator`` for reproducibility.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    prior = MotionPrior(model)
+    history = _start_states(model, start)
+    if samples is not None:
+        history = history.expand(samples, *history.shape[-2:]).clone()
+    states = []
+    previous = history[..., -1, :]
+    before = history[..., -2, :] if prior.order == 2 else None
+    for _ in range(steps):
+        mean, variance = prior.one_step(previous, before, with_variance=samples is not None)
+        if samples is not None:
+            noise = torch.randn(mean.shape, dtype=mean.dtype, device=mean.device, generator=generator)
+            mean = mean + variance.sqrt().unsqueeze(-1) * noise
+        states.append(mean)
+        before, previous = previous, mean
+    return torch.stack(states, dim=-2)
+
+
+class ObservationMap:
+    """The GP map from latent positions to observations, in the data's original units."""
+
+    def __init__(self, model: GPDM):
+        self.gp = _ConditionedGP(model.obs_kernel, model.X, model.Y, what="observation kernel K_Y")
+        self.mean = model.mean.detach()
+        self.w_sq = (model.w.detach()) ** 2
+        self.dtype, self.device, self.latent_dim = model.X.dtype, model.X.device, model.latent_dim
+
+    @torch.no_grad()
+    def __call__(self, latents, *, with_variance: bool = True):
+        """Mean ``(..., D)`` (column means added back) and per-dimension predictive variance
+        ``(..., D)`` (``(k(x,x) + 1/beta - k' K_Y^-1 k) / w_d^2``) at ``latents (..., q)``."""
+        latents = torch.as_tensor(latents, dtype=self.dtype, device=self.device)
+        _check_states("latents", latents, self.latent_dim)
+        mean, variance = self.gp(latents, with_variance=with_variance)
+        mean = mean + self.mean
+        if variance is not None:
+            variance = variance.unsqueeze(-1) / self.w_sq
+        return mean, variance
+
+
+@torch.no_grad()
+def project(model: GPDM, latents, *, with_variance: bool = True):
+    """Observation-space mean and variance at ``latents (..., q)``; see :class:`ObservationMap`."""
+    return ObservationMap(model)(latents, with_variance=with_variance)
