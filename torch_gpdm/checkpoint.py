@@ -6,14 +6,13 @@ and read with ``torch.load(weights_only=True)``, so loading never runs pickled c
 
 from __future__ import annotations
 
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import torch
 
 from .errors import CheckpointError
+from .files import atomic_write
 from .model import GPDM
 
 FORMAT = "torch-gpdm/gpdm"
@@ -33,22 +32,6 @@ def model_config(model: GPDM) -> dict:
         "channels": model.channels,
         "dtype": str(model.X.dtype).removeprefix("torch."),
     }
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call ``write(file_object)`` on a temporary file beside ``path``, then rename it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            write(stream)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def save(model: GPDM, path, *, metadata: dict | None = None) -> Path:

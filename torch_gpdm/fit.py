@@ -87,7 +87,7 @@ class _Objective:
             if torch.isfinite(value):
                 value.backward()
                 if all(p.grad is None or torch.isfinite(p.grad).all() for p in self.params):
-                    self.best = min(self.best, float(value))
+                    self.best = min(self.best, value.detach().item())
                     return value.detach()
         except GPDMNumericalError:
             pass

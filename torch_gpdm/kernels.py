@@ -15,6 +15,23 @@ from torch import nn
 from .constraints import LOG_LOWER, LOG_UPPER, positive, to_log
 
 
+def _rbf_exponent_factors(a, b, gamma, amp):
+    """Factors whose product ``A @ B.T`` is ``ln amp - gamma/2 |a_i - b_j|^2`` (one matmul
+    instead of four elementwise passes over the ``(M, N)`` result)."""
+    ones_a = torch.ones_like(a[:, :1])
+    ones_b = torch.ones_like(b[:, :1])
+    left = torch.cat([a, ones_a, (a * a).sum(-1, keepdim=True)], dim=1)
+    bias = torch.log(amp) - 0.5 * gamma * (b * b).sum(-1, keepdim=True)
+    right = torch.cat([gamma * b, bias, -0.5 * gamma * ones_b], dim=1)
+    return left, right
+
+
+def _rbf_predict_cross(a, b, gamma, amp):
+    exponent = _rbf_exponent_factors(a, b, gamma, amp)
+    # ln amp bounds the exponent from above; round-off must not push a value past it.
+    return (exponent[0] @ exponent[1].T).clamp_max_(torch.log(amp)).exp_()
+
+
 def squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Pairwise ``|a_i - b_j|^2`` for ``a (..., M, d)``, ``b (..., N, d)``; clamped at zero."""
     sq = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(-2) - 2.0 * a @ b.transpose(-1, -2)
@@ -68,6 +85,12 @@ class Kernel(nn.Module):
         """Noise-free prior variance ``k(a_i, a_i)``, shape ``(..., M)``."""
         raise NotImplementedError
 
+    @torch.no_grad()
+    def predict_cross(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """:meth:`cross` for ``a (M, d)``, ``b (N, d)`` without autograd, in as few passes over
+        the ``(M, N)`` result as possible (the cost of batched prediction)."""
+        return self.cross(a, b)
+
     def matrix(self, a: torch.Tensor) -> torch.Tensor:
         """Training Gram matrix ``(N, N)`` with the noise on its diagonal."""
         gram = self.cross(a, a)
@@ -103,6 +126,11 @@ class RBFKernel(Kernel):
     def diag(self, a):
         return self.params[1].expand(a.shape[:-1])
 
+    @torch.no_grad()
+    def predict_cross(self, a, b):
+        gamma, amp, _ = self.params
+        return _rbf_predict_cross(a, b, gamma, amp)
+
 
 class LinearKernel(Kernel):
     """``lin * a . b``; parameters ``[lin, beta]``."""
@@ -131,6 +159,11 @@ class LinearRBFKernel(Kernel):
     def diag(self, a):
         lin, _, amp, _ = self.params
         return lin * (a * a).sum(-1) + amp
+
+    @torch.no_grad()
+    def predict_cross(self, a, b):
+        lin, gamma, amp, _ = self.params
+        return _rbf_predict_cross(a, b, gamma, amp).addmm_(a, b.T, alpha=float(lin))
 
 
 #: dynamics kernels by user-facing name and by the original code's ``modelType(3)``

@@ -32,7 +32,7 @@ class _ConditionedGP:
     def __call__(self, query: torch.Tensor, *, with_variance: bool = True):
         """Mean ``(..., C)`` and variance ``(...)`` (including the noise) at ``query (..., d)``."""
         flat = query.reshape(-1, query.shape[-1])
-        cross = self.kernel.cross(flat, self.inputs)  # (M, N)
+        cross = self.kernel.predict_cross(flat, self.inputs)  # (M, N)
         mean = cross @ self.alpha
         variance = None
         if with_variance:
