@@ -114,6 +114,14 @@ def _snapshot(model: GPDM) -> dict[str, torch.Tensor]:
     return {name: p.detach().clone() for name, p in model.named_parameters()}
 
 
+def _objective_or_nan(model: GPDM, balance: float) -> float:
+    try:
+        with torch.no_grad():
+            return float(model.neg_log_posterior(balance))
+    except GPDMNumericalError:
+        return math.nan
+
+
 def _all_finite(model: GPDM) -> bool:
     return all(torch.isfinite(p).all() for p in model.parameters())
 
@@ -184,15 +192,14 @@ def fit(
                 # The boxed objective is flat outside [1e-6, 1e6]: clamping changes nothing.
                 model.obs_kernel.project_to_box()
                 model.dyn_kernel.project_to_box()
-            if not _all_finite(model):
+            previous, current = current, _objective_or_nan(model, lam)
+            if not (_all_finite(model) and math.isfinite(current)):
                 model.load_state_dict({**model.state_dict(), **good})
                 raise GPDMNumericalError(
-                    f"the fit diverged in round {round_index + 1} (non-finite parameters); the model was "
-                    "restored to its last finite state. Try balance='auto', fewer latent dimensions, "
-                    "standardised data, or fewer iterations per round."
+                    f"the fit diverged in round {round_index + 1} (non-finite parameters or objective); the "
+                    "model was restored to its last finite state. Try balance='auto', fewer latent "
+                    "dimensions, standardised data, or fewer iterations per round."
                 )
-            with torch.no_grad():
-                previous, current = current, float(model.neg_log_posterior(lam))
             history.objective.append(current)
             history.rounds = round_index + 1
             good = _snapshot(model)

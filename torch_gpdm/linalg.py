@@ -24,10 +24,10 @@ def safe_cholesky(matrix: torch.Tensor, *, what: str = "kernel matrix") -> torch
     :class:`NotPositiveDefiniteError` is raised with advice rather than returning NaN.
     """
     factor, info = torch.linalg.cholesky_ex(matrix)
-    if int(info) == 0:
-        # NaN/inf in the matrix propagates into the factor's diagonal: a cheap check.
-        if torch.isfinite(factor.diagonal()).all():
-            return factor
+    # NaN/inf in the matrix shows up as a failed factorisation or a non-finite diagonal.
+    if int(info) == 0 and torch.isfinite(factor.diagonal()).all():
+        return factor
+    if not torch.isfinite(matrix).all():
         raise NotPositiveDefiniteError(
             f"{what} contains NaN or inf: the latent positions or hyperparameters have diverged. "
             "Try a smaller latent dimension, standardising the data, or the balanced objective "

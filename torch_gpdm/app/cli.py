@@ -7,6 +7,7 @@ together; the core of ``torch_gpdm`` never imports ``kinematics`` or ``capture``
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import os
 import sys
@@ -24,6 +25,9 @@ from ..kernels import DYNAMICS_KERNELS
 from ..model import GPDM
 
 log = logging.getLogger("torch_gpdm.cli")
+
+#: modules of ``torch_gpdm.app`` that add their own subcommands through ``register(commands)``
+COMMAND_MODULES: tuple[str, ...] = ()
 
 
 def _frames(text: str | None):
@@ -244,6 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo_parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic flight")
     demo_parser.add_argument("--quick", action="store_true", help="a short run (also when CI is set)")
     demo_parser.set_defaults(run=cmd_demo)
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"{__package__}.{name}").register(commands)
     return parser
 
 
