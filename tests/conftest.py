@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -32,3 +33,15 @@ def shared_data() -> Path:
 def shared_file(shared_data):
     """``shared_file("cmu_mocap_walk/35_01.amc")`` -> Path, skipping if that file is missing."""
     return require_file
+
+
+@pytest.fixture(autouse=True, scope="session")
+def single_thread():
+    """Run the suite's torch work on one intra-op thread, then restore the setting.
+
+    The test kernels are ~100 x 100: a second thread buys nothing, and on a loaded 2-core
+    machine OpenMP's spinning threads made a 4 s fit take 70-140 s."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

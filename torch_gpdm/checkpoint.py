@@ -73,6 +73,8 @@ def _read(path: Path) -> dict:
 
 def _rebuild(config: dict, state: dict) -> GPDM:
     Y, X = state["Y"], state["X"]
+    if X.ndim != 2 or X.shape[1] != config["latent_dim"]:
+        raise ValueError(f"stored latents have shape {tuple(X.shape)} but the config says q={config['latent_dim']}")
     with warnings.catch_warnings():
         # Warnings about the data (constant columns) were given when the model was first built.
         warnings.simplefilter("ignore", UserWarning)

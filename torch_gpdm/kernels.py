@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from .constraints import LOG_LOWER, LOG_UPPER, positive, to_log
+from .gram import gp_data_term, gram_matrix
 
 
 def _rbf_exponent_factors(a, b, gamma, amp):
@@ -92,11 +93,17 @@ class Kernel(nn.Module):
         return self.cross(a, b)
 
     def matrix(self, a: torch.Tensor) -> torch.Tensor:
-        """Training Gram matrix ``(N, N)`` with the noise on its diagonal."""
-        gram = self.cross(a, a)
-        # In place on a fresh product: nothing saved for backward depends on its values.
-        gram.diagonal(dim1=-2, dim2=-1).add_(self.noise)
-        return gram
+        """Training Gram matrix ``(N, N)`` of ``a (N, d)`` with the noise on its diagonal."""
+        return gram_matrix(a, noise=self.noise, **self._gram_parts())
+
+    def data_term(self, a: torch.Tensor, targets: torch.Tensor, *, what: str = "kernel matrix") -> torch.Tensor:
+        """``0.5 C logdet K + 0.5 tr(B' K^-1 B)`` for ``K = matrix(a)`` and ``targets B (N, C)``,
+        factoring K once; see :func:`~torch_gpdm.gram.gp_data_term`."""
+        return gp_data_term(a, targets, noise=self.noise, what=what, **self._gram_parts())
+
+    def _gram_parts(self) -> dict[str, torch.Tensor]:
+        """``lin``, ``gamma``, ``amp`` for :func:`~torch_gpdm.gram.gram_matrix`."""
+        raise NotImplementedError
 
     def log_prior(self, *, boxed: bool = False) -> torch.Tensor:
         """The original's ``-sum ln theta`` (1/theta priors on the unclamped log values).
@@ -126,6 +133,10 @@ class RBFKernel(Kernel):
     def diag(self, a):
         return self.params[1].expand(a.shape[:-1])
 
+    def _gram_parts(self):
+        gamma, amp, _ = self.params
+        return {"gamma": gamma, "amp": amp}
+
     @torch.no_grad()
     def predict_cross(self, a, b):
         gamma, amp, _ = self.params
@@ -144,6 +155,9 @@ class LinearKernel(Kernel):
     def diag(self, a):
         return self.params[0] * (a * a).sum(-1)
 
+    def _gram_parts(self):
+        return {"lin": self.params[0]}
+
 
 class LinearRBFKernel(Kernel):
     """``lin * a . b + amp * exp(-gamma/2 |a - b|^2)``; parameters ``[lin, gamma, amp, beta]``
@@ -160,6 +174,10 @@ class LinearRBFKernel(Kernel):
         lin, _, amp, _ = self.params
         return lin * (a * a).sum(-1) + amp
 
+    def _gram_parts(self):
+        lin, gamma, amp, _ = self.params
+        return {"lin": lin, "gamma": gamma, "amp": amp}
+
     @torch.no_grad()
     def predict_cross(self, a, b):
         lin, gamma, amp, _ = self.params
@@ -171,9 +189,17 @@ DYNAMICS_KERNELS = {"rbf": RBFKernel, "linear": LinearKernel, "linear+rbf": Line
 WANG_KERNEL_CODES = {1: "rbf", 2: "linear", 5: "linear+rbf"}
 
 
+def dynamics_kernel_name(name) -> str:
+    """The canonical name of a dynamics kernel (``"linear+rbf"``, ``"rbf"``, ``"linear"``)."""
+    key = name.lower().replace(" ", "") if isinstance(name, str) else None
+    if key not in DYNAMICS_KERNELS:
+        raise ValueError(
+            f"unknown dynamics kernel {name!r}; choose one of {sorted(DYNAMICS_KERNELS)} "
+            f"(the original's codes {sorted(WANG_KERNEL_CODES)} go through GPDM.from_wang)"
+        )
+    return key
+
+
 def dynamics_kernel(name: str, params=None, *, dtype=torch.float64, device=None) -> Kernel:
     """Build a dynamics kernel by name (``"linear+rbf"``, ``"rbf"``, ``"linear"``)."""
-    key = name.lower().replace(" ", "")
-    if key not in DYNAMICS_KERNELS:
-        raise ValueError(f"unknown dynamics kernel {name!r}; choose one of {sorted(DYNAMICS_KERNELS)}")
-    return DYNAMICS_KERNELS[key](params, dtype=dtype, device=device)
+    return DYNAMICS_KERNELS[dynamics_kernel_name(name)](params, dtype=dtype, device=device)

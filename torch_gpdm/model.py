@@ -22,8 +22,8 @@ from .dynamics import (
     DynamicsSpec,
     segment_starts,
 )
-from .kernels import WANG_KERNEL_CODES, Kernel, RBFKernel, dynamics_kernel
-from .linalg import gaussian_data_term, safe_cholesky
+from .kernels import WANG_KERNEL_CODES, Kernel, RBFKernel, dynamics_kernel, dynamics_kernel_name
+from .linalg import safe_cholesky
 
 #: kappa^2, the variance of the prior on each weight w_d
 W_PRIOR_VARIANCE = 1e6
@@ -36,6 +36,8 @@ def resolve_balance(balance, data_dim: int, latent_dim: int) -> float:
         if balance.lower() != "auto":
             raise ValueError(f"balance must be a positive number or 'auto', got {balance!r}")
         return data_dim / latent_dim
+    if isinstance(balance, bool) or not isinstance(balance, (int, float, np.floating, np.integer)):
+        raise ValueError(f"balance must be a positive number or 'auto', got {balance!r}")
     value = float(balance)
     if not math.isfinite(value) or value <= 0:
         raise ValueError(f"balance must be a positive finite number, got {balance!r}")
@@ -136,13 +138,15 @@ class GPDM(nn.Module):
         sequences, dtype, device = _as_sequences(Y, dtype, device)
         stacked = torch.cat(sequences, dim=0)
         n_frames, data_dim = stacked.shape
+        if isinstance(latent_dim, bool) or not float(latent_dim).is_integer():
+            raise ValueError(f"latent dimension must be a whole number, got {latent_dim!r}")
         latent_dim = int(latent_dim) if X is None else int(np.shape(X)[-1])
         if not 1 <= latent_dim < data_dim:
             raise ValueError(
                 f"latent dimension must be at least 1 and below the data dimension D={data_dim}, got {latent_dim}"
             )
         self.spec = DynamicsSpec(order=order, output=output, inputs=inputs)
-        self.kernel_name = kernel.lower().replace(" ", "")
+        self.kernel_name = dynamics_kernel_name(kernel)
         lengths = [seq.shape[0] for seq in sequences]
         self.index = DynamicsIndex.build(lengths, order, device=device)
 
@@ -231,18 +235,16 @@ class GPDM(nn.Module):
         n, d, q = self.n_frames, self.data_dim, self.latent_dim
         w = self.w
 
-        k_y = self.obs_kernel.matrix(X)
-        factor_y = safe_cholesky(k_y.detach(), what="observation kernel K_Y")
-        log_lik_y = -0.5 * d * n * LOG_2PI - gaussian_data_term(k_y, Y * w, factor_y)
+        data_y = self.obs_kernel.data_term(X, Y * w, what="observation kernel K_Y")
+        log_lik_y = -0.5 * d * n * LOG_2PI - data_y
         log_lik_y = log_lik_y + n * self.log_w.sum() + self.obs_kernel.log_prior(boxed=boxed_priors)
         log_lik_y = log_lik_y + d * math.log(2.0) - 0.5 * d * math.log(2.0 * math.pi * W_PRIOR_VARIANCE)
         log_lik_y = log_lik_y - 0.5 / W_PRIOR_VARIANCE * (w * w).sum()
 
         inputs, outputs = self.dynamics_pairs()
-        k_x = self.dyn_kernel.matrix(inputs)
-        factor_x = safe_cholesky(k_x.detach(), what="dynamics kernel K_X")
+        data_x = self.dyn_kernel.data_term(inputs, outputs, what="dynamics kernel K_X")
         n_pairs, n_seq = outputs.shape[0], self.lengths.numel()
-        log_lik_dyn = -0.5 * q * n_pairs * LOG_2PI - gaussian_data_term(k_x, outputs, factor_x)
+        log_lik_dyn = -0.5 * q * n_pairs * LOG_2PI - data_x
         first = X[self.index.starts]
         log_lik_dyn = log_lik_dyn - 0.5 * n_seq * q * LOG_2PI - 0.5 * (first * first).sum()
         if self.spec.order == 2:
@@ -327,9 +329,10 @@ class GPDM(nn.Module):
         ``Y (N, D)`` already mean-subtracted, ``X (N, q)``, ``theta (3,)``, ``thetad``,
         ``w (D,)``, ``segments`` the 1-based first row of each sequence, ``model_type`` the
         original triple such as ``(0, 1, 5)`` (second order, velocity output, linear+RBF)."""
-        code = [int(round(float(c))) for c in np.asarray(model_type, dtype=np.float64).ravel()]
-        if len(code) != 3:
-            raise ValueError(f"model_type must be a triple like (0, 1, 5), got {code}")
+        raw = np.asarray(model_type, dtype=np.float64).ravel()
+        if raw.size != 3 or not np.all(raw == np.round(raw)):
+            raise ValueError(f"model_type must be a triple of whole numbers like (0, 1, 5), got {raw.tolist()}")
+        code = [int(c) for c in raw]
         if code[0] not in WANG_INPUT_CODES or code[1] not in WANG_OUTPUT_CODES or code[2] not in WANG_KERNEL_CODES:
             raise ValueError(
                 f"unsupported model_type {tuple(code)}: inputs {sorted(WANG_INPUT_CODES)}, "
