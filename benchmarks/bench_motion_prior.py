@@ -1,5 +1,9 @@
 """One-step predictive distribution for 10,000 particles against a 500-frame model
-(second order, linear+RBF, q=3): mean and variance (target: <= 20 ms on CPU)."""
+(second order, linear+RBF, q=3): mean and variance (target: <= 20 ms on CPU).
+
+Also timed, as a floor for any exact float64 variance: the one (N, N) x (N, P) triangular
+solve that ``k' K^-1 k`` needs for P particles, on its own.
+"""
 
 from __future__ import annotations
 
@@ -33,6 +37,8 @@ def main() -> None:
     before = latents[rows - 2] + jitter if args.order == 2 else None
     both = best_of(lambda: prior.one_step(previous, before), repeats=10)
     mean_only = best_of(lambda: prior.one_step(previous, before, with_variance=False), repeats=10)
+    cross = torch.randn(prior.gp.inputs.shape[0], args.particles, dtype=torch.float64, generator=generator)
+    solve_floor = best_of(lambda: torch.linalg.solve_triangular(prior.gp.factor, cross, upper=False), repeats=10)
     emit(
         "motion_prior_one_step",
         frames=args.frames,
@@ -40,6 +46,7 @@ def main() -> None:
         order=args.order,
         mean_and_variance_ms=1e3 * both,
         mean_only_ms=1e3 * mean_only,
+        variance_solve_floor_ms=1e3 * solve_floor,
         target_ms=20.0,
     )
 

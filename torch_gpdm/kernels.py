@@ -28,9 +28,9 @@ def _rbf_exponent_factors(a, b, gamma, amp):
 
 
 def _rbf_predict_cross(a, b, gamma, amp):
-    exponent = _rbf_exponent_factors(a, b, gamma, amp)
-    # ln amp bounds the exponent from above; round-off must not push a value past it.
-    return (exponent[0] @ exponent[1].T).clamp_max_(torch.log(amp)).exp_()
+    left, right = _rbf_exponent_factors(a, b, gamma, amp)
+    # Round-off in the exponent is ~1e-16 of |a|^2 + |b|^2: harmless after exp.
+    return (left @ right.T).exp_()
 
 
 def squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -16,6 +16,8 @@ from .linalg import safe_cholesky
 from .model import GPDM
 
 LOG_2PI = math.log(2.0 * math.pi)
+#: size of one block of the (queries, training points) cross-kernel: about an L2 cache
+_BLOCK_BYTES = 1 << 20
 
 
 class _ConditionedGP:
@@ -32,15 +34,26 @@ class _ConditionedGP:
     def __call__(self, query: torch.Tensor, *, with_variance: bool = True):
         """Mean ``(..., C)`` and variance ``(...)`` (including the noise) at ``query (..., d)``."""
         flat = query.reshape(-1, query.shape[-1])
-        cross = self.kernel.predict_cross(flat, self.inputs)  # (M, N)
+        # Blocks of queries keep each (block, N) cross-kernel in cache through its passes.
+        rows = max(64, _BLOCK_BYTES // (flat.element_size() * max(self.inputs.shape[0], 1)))
+        means, variances = [], []
+        for block in torch.split(flat, rows):
+            mean, variance = self._block(block, with_variance)
+            means.append(mean)
+            variances.append(variance)
+        mean = torch.cat(means).reshape(*query.shape[:-1], -1)
+        variance = torch.cat(variances).reshape(query.shape[:-1]) if with_variance else None
+        return mean, variance
+
+    def _block(self, block: torch.Tensor, with_variance: bool):
+        cross = self.kernel.predict_cross(block, self.inputs)  # (B, N)
         mean = cross @ self.alpha
-        variance = None
-        if with_variance:
-            solved = torch.linalg.solve_triangular(self.factor, cross.T, upper=False)  # (N, M)
-            variance = self.kernel.diag(flat) + self.noise - (solved * solved).sum(0)
-            # Round-off can push a tiny variance below the noise floor; never below it.
-            variance = variance.clamp_min(self.noise).reshape(query.shape[:-1])
-        return mean.reshape(*query.shape[:-1], -1), variance
+        if not with_variance:
+            return mean, None
+        solved = torch.linalg.solve_triangular(self.factor, cross.T, upper=False)  # (N, B)
+        variance = self.kernel.diag(block) + self.noise - (solved * solved).sum(0)
+        # Round-off can push a tiny variance below the noise floor; never below it.
+        return mean, variance.clamp_min(self.noise)
 
 
 def _check_states(name: str, states: torch.Tensor, latent_dim: int) -> None:
