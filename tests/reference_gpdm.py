@@ -18,8 +18,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
-import torch
 
 KAPPA_SQ = 1e6
 LOW, HIGH = 1e-6, 1e6
