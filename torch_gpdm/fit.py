@@ -95,7 +95,8 @@ class _Objective:
         for p in self.params:
             p.grad = torch.zeros_like(p)
         anchor = self.best if math.isfinite(self.best) else 0.0
-        return torch.tensor(anchor + 1e4 * (1.0 + abs(anchor)), dtype=self.params[0].dtype)
+        like = self.params[0]
+        return torch.tensor(anchor + 1e4 * (1.0 + abs(anchor)), dtype=like.dtype, device=like.device)
 
 
 def _lbfgs(params, iterations: int) -> torch.optim.LBFGS:
