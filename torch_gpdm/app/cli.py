@@ -27,7 +27,9 @@ from ..model import GPDM
 log = logging.getLogger("torch_gpdm.cli")
 
 #: modules of ``torch_gpdm.app`` that add their own subcommands through ``register(commands)``
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = (
+    # one module name per line, e.g. "sample_cli",
+)
 
 
 def _frames(text: str | None):
