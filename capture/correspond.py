@@ -1,0 +1,201 @@
+"""Marker correspondence across views: automatic matching of one frame's detections.
+
+``match_frame`` takes every camera's unlabelled 2-D detections of one synchronized frame and finds
+the 3-D points that explain them:
+
+1. every pair of detections in two cameras that lies within ``epipolar_px`` of the other's epipolar
+   line is a candidate; it is triangulated (it must lie in front of both cameras);
+2. the candidate is projected into the other cameras and picks up, in each, the nearest detection
+   within ``reprojection_px``; it is triangulated again from all its views, and views that still
+   reproject worse than ``reprojection_px`` are dropped (worst first);
+3. candidates are accepted greedily, most views first, then smallest error; a detection already
+   taken is not used again, so a blob that holds two touching markers (a merged blob) serves the
+   first point and the second point is triangulated from its remaining views, if it has two.
+
+A point is *ambiguous* when a rejected candidate with as many views, sharing one of its
+detections, fits almost as well (within ``ambiguity_ratio`` of its error): typically two markers on
+one epipolar line seen by only two cameras. Ambiguous points are kept and flagged.
+
+Hand labels (``labels.read_labels``) bypass all this; ``tracks.link_tracks`` names the matched points
+over time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cameras import CameraRig
+from .triangulate import triangulate_normalized
+
+__all__ = ["FrameMatches", "epipolar_distances", "match_frame"]
+
+
+@dataclass
+class FrameMatches:
+    """Points found in one frame.
+
+    Attributes:
+        points: ``(P, 3)`` world points.
+        views: ``(C, P)`` index of the detection each camera contributed, ``-1`` if none.
+        errors: ``(C, P)`` reprojection error (px) of the contributed detections, NaN elsewhere.
+        ambiguous: ``(P,)`` whether a competing match fitted almost as well.
+        unmatched: ``{camera index: detection indices}`` used by no point.
+    """
+
+    points: np.ndarray
+    views: np.ndarray
+    errors: np.ndarray
+    ambiguous: np.ndarray
+    unmatched: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _skew(v) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def epipolar_distances(rig: CameraRig, a: int, b: int, norm_a, norm_b) -> np.ndarray:
+    """``(n_a, n_b)`` symmetric epipolar distance in pixels between undistorted normalised
+    coordinates ``norm_a`` ``(n_a, 2)`` of camera ``a`` and ``norm_b`` ``(n_b, 2)`` of camera ``b``
+    (each direction's point-to-line distance scaled by that camera's focal length, then averaged)."""
+    ca, cb = rig[a], rig[b]
+    R = cb.rotation @ ca.rotation.T
+    t = cb.translation - R @ ca.translation
+    E = _skew(t) @ R  # x_b^T E x_a = 0
+    ha = np.hstack([norm_a, np.ones((len(norm_a), 1))])
+    hb = np.hstack([norm_b, np.ones((len(norm_b), 1))])
+    lines_b = ha @ E.T  # (n_a, 3): epipolar lines in b
+    lines_a = hb @ E  # (n_b, 3): epipolar lines in a
+    algebraic = hb @ E @ ha.T  # (n_b, n_a)
+    d_b = np.abs(algebraic.T) / np.linalg.norm(lines_b[:, :2], axis=1, keepdims=True)
+    d_a = np.abs(algebraic.T) / np.linalg.norm(lines_a[:, :2], axis=1)[None, :]
+    focal_a = 0.5 * (ca.matrix[0, 0] + ca.matrix[1, 1])
+    focal_b = 0.5 * (cb.matrix[0, 0] + cb.matrix[1, 1])
+    return 0.5 * (d_a * focal_a + d_b * focal_b)
+
+
+class _Solver:
+    """Triangulation and reprojection of candidate view sets of one frame."""
+
+    def __init__(self, rig: CameraRig, pixels: list[np.ndarray]):
+        self.rig = rig
+        self.pixels = pixels
+        self.normalized = [cam.normalize(p) if len(p) else p.reshape(0, 2) for cam, p in zip(rig, pixels)]
+        self.extrinsics = np.stack([cam.extrinsic for cam in rig])
+
+    def solve(self, views: dict[int, int]) -> tuple[np.ndarray, dict[int, float]]:
+        cams = sorted(views)
+        norm = np.stack([self.normalized[c][views[c]] for c in cams])[:, None, :]
+        X = triangulate_normalized(norm, self.extrinsics[cams])[0]
+        errors = {c: self.error(c, X, views[c]) for c in cams}
+        return X, errors
+
+    def project(self, c: int, X) -> np.ndarray:
+        return self.rig[c].project(X)
+
+    def error(self, c: int, X, index: int) -> float:
+        return float(np.linalg.norm(self.project(c, X) - self.pixels[c][index]))
+
+    def in_front(self, X, cams) -> bool:
+        return bool(np.all([(self.rig[c].rotation @ X + self.rig[c].translation)[2] > 0 for c in cams]))
+
+
+def _as_pixels(detections, n_cameras: int) -> list[np.ndarray]:
+    if len(detections) != n_cameras:
+        raise ValueError(f"need detections for all {n_cameras} cameras, got {len(detections)}")
+    out = []
+    for c, points in enumerate(detections):
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2) if len(points) else np.zeros((0, 2))
+        if not np.isfinite(points).all():
+            raise ValueError(f"camera {c}: detections must be finite (drop missing points, do not pass NaN)")
+        out.append(points)
+    return out
+
+
+def match_frame(rig: CameraRig, detections, *, epipolar_px: float = 3.0, reprojection_px: float = 3.0,
+                min_views: int = 2, ambiguity_ratio: float = 1.5) -> FrameMatches:
+    """Match one frame's detections across the cameras of ``rig``.
+
+    Args:
+        rig: the ``C`` calibrated cameras.
+        detections: ``C`` arrays ``(n_c, 2)`` of distorted pixels (``n_c`` may be 0), in rig order.
+        epipolar_px: largest symmetric epipolar distance of a candidate pair (px).
+        reprojection_px: largest reprojection error of a view a point keeps (px).
+        min_views: fewest views a point needs (>= 2).
+        ambiguity_ratio: a rival with as many views and an error below this times the point's
+            (plus half a pixel) makes the point ambiguous.
+    Returns:
+        ``FrameMatches`` (see the module docstring).
+    """
+    if min_views < 2:
+        raise ValueError(f"min_views must be >= 2, got {min_views}")
+    if not (epipolar_px > 0 and reprojection_px > 0):
+        raise ValueError(f"epipolar_px and reprojection_px must be > 0, got {epipolar_px}, {reprojection_px}")
+    C = len(rig)
+    pixels = _as_pixels(detections, C)
+    solver = _Solver(rig, pixels)
+    candidates: dict[frozenset, tuple[dict, np.ndarray, dict]] = {}
+    for a in range(C):
+        for b in range(a + 1, C):
+            if not len(pixels[a]) or not len(pixels[b]):
+                continue
+            close = np.argwhere(epipolar_distances(rig, a, b, solver.normalized[a], solver.normalized[b]) < epipolar_px)
+            for i, j in close:
+                views = {a: int(i), b: int(j)}
+                X, _ = solver.solve(views)
+                if not np.isfinite(X).all() or not solver.in_front(X, (a, b)):
+                    continue
+                for c in range(C):
+                    if c in views or not len(pixels[c]):
+                        continue
+                    d = np.linalg.norm(pixels[c] - solver.project(c, X), axis=1)
+                    k = int(np.nanargmin(d)) if np.isfinite(d).any() else -1
+                    if k >= 0 and d[k] < reprojection_px:
+                        views[c] = k
+                X, errors = solver.solve(views)
+                while len(views) > min_views and max(errors.values()) > reprojection_px:
+                    del views[max(errors, key=errors.get)]
+                    X, errors = solver.solve(views)
+                if max(errors.values()) > reprojection_px or not solver.in_front(X, views):
+                    continue
+                candidates.setdefault(frozenset(views.items()), (views, X, errors))
+    ranked = sorted(candidates.values(), key=lambda v: (-len(v[0]), float(np.mean(list(v[2].values())))))
+    taken: set[tuple[int, int]] = set()
+    accepted = []
+    for views, X, errors in ranked:
+        free = {c: k for c, k in views.items() if (c, k) not in taken}
+        if len(free) < min_views:
+            continue
+        if len(free) < len(views):
+            X, errors = solver.solve(free)
+            if max(errors.values()) > reprojection_px:
+                continue
+        accepted.append((free, X, errors, views))
+        taken.update(free.items())
+    P = len(accepted)
+    points = np.full((P, 3), np.nan)
+    view_index = np.full((C, P), -1, dtype=np.int64)
+    view_errors = np.full((C, P), np.nan)
+    ambiguous = np.zeros(P, dtype=bool)
+    chosen = {id(original) for *_, original in accepted}
+    for p, (free, X, errors, original) in enumerate(accepted):
+        points[p] = X
+        for c, k in free.items():
+            view_index[c, p] = k
+            view_errors[c, p] = errors[c]
+        own = float(np.mean(list(errors.values())))
+        mine = set(original.items())
+        for views, _, rival_errors in ranked:
+            if id(views) in chosen or len(views) < len(original) or not (mine & set(views.items())):
+                continue
+            if set(views.items()) <= mine:
+                continue
+            if float(np.mean(list(rival_errors.values()))) < ambiguity_ratio * own + 0.5:
+                ambiguous[p] = True
+                break
+    unmatched = {c: sorted(set(range(len(pixels[c]))) - {k for (cc, k) in taken if cc == c}) for c in range(C)}
+    return FrameMatches(points, view_index, view_errors, ambiguous, unmatched)
