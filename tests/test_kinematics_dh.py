@@ -1,0 +1,159 @@
+"""DH rows and kinematic trees: analytic known values, gradients, Jacobians and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from kinematics.dh import DHJoint, KinematicTree, Link, dh_chain
+from kinematics.skeletons import bat_skeleton, bat_wing
+from kinematics.transforms import (
+    dh_modified,
+    dh_standard,
+    inverse,
+    matrix_to_rpy,
+    rpy_to_matrix,
+)
+
+
+def planar_arm(l1=0.7, l2=0.4):
+    return dh_chain([DHJoint("q1", a=l1), DHJoint("q2", a=l2)], name="planar")
+
+
+def test_planar_two_link_arm_matches_the_textbook_formula():
+    tree = planar_arm()
+    q = torch.tensor([[0.3, -1.1], [2.0, 0.5], [0.0, 0.0]], dtype=torch.float64)
+    tip = tree.point_positions(q, ["tip"])[:, 0]
+    q1, q2 = q[:, 0], q[:, 1]
+    expected = torch.stack([0.7 * torch.cos(q1) + 0.4 * torch.cos(q1 + q2),
+                            0.7 * torch.sin(q1) + 0.4 * torch.sin(q1 + q2), torch.zeros_like(q1)], dim=-1)
+    torch.testing.assert_close(tip, expected, rtol=0, atol=1e-14)
+    # analytic Jacobian of the textbook arm
+    _, jac = tree.point_jacobian(q, ["tip"])
+    s1, s12 = torch.sin(q1), torch.sin(q1 + q2)
+    c1, c12 = torch.cos(q1), torch.cos(q1 + q2)
+    expected_jac = torch.stack([torch.stack([-0.7 * s1 - 0.4 * s12, -0.4 * s12], -1),
+                                torch.stack([0.7 * c1 + 0.4 * c12, 0.4 * c12], -1)], dim=-2)
+    torch.testing.assert_close(jac[:, 0, :2], expected_jac, rtol=0, atol=1e-14)
+
+
+def test_standard_and_modified_rows_are_the_written_products():
+    t, d, a, al = (torch.tensor(v, dtype=torch.float64) for v in (0.4, 0.2, -0.3, 1.1))
+
+    def rz(x):
+        return torch.tensor([[math.cos(x), -math.sin(x), 0, 0], [math.sin(x), math.cos(x), 0, 0], [0, 0, 1, 0],
+                             [0, 0, 0, 1]], dtype=torch.float64)
+
+    def rx(x):
+        return torch.tensor([[1, 0, 0, 0], [0, math.cos(x), -math.sin(x), 0], [0, math.sin(x), math.cos(x), 0],
+                             [0, 0, 0, 1]], dtype=torch.float64)
+
+    def tz(x):
+        m = torch.eye(4, dtype=torch.float64)
+        m[2, 3] = x
+        return m
+
+    def tx(x):
+        m = torch.eye(4, dtype=torch.float64)
+        m[0, 3] = x
+        return m
+
+    torch.testing.assert_close(dh_standard(t, d, a, al), rz(0.4) @ tz(0.2) @ tx(-0.3) @ rx(1.1), rtol=0, atol=1e-15)
+    torch.testing.assert_close(dh_modified(t, d, a, al), rx(1.1) @ tx(-0.3) @ rz(0.4) @ tz(0.2), rtol=0, atol=1e-15)
+
+
+def test_prismatic_joint_moves_along_its_axis_and_limits_clamp():
+    tree = dh_chain([DHJoint("slide", "prismatic", alpha=math.pi / 2, lower=0.0, upper=1.0), DHJoint("turn", a=0.5)])
+    q = torch.tensor([[0.25, 0.0], [2.0, 0.0]], dtype=torch.float64)
+    tip = tree.point_positions(tree.clamp(q), ["tip"])[:, 0]
+    torch.testing.assert_close(tip, torch.tensor([[0.5, 0.0, 0.25], [0.5, 0.0, 1.0]], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("make", [lambda: bat_wing("R"), lambda: bat_skeleton()])
+def test_point_jacobian_matches_autograd(make):
+    tree = make()
+    q = 0.4 * torch.randn(3, tree.n_joints, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    _, jac = tree.point_jacobian(q)
+    auto = torch.autograd.functional.jacobian(lambda v: tree.point_positions(v).sum(0), q)  # (P, 3, N, J)
+    torch.testing.assert_close(jac, auto.permute(2, 0, 1, 3), rtol=0, atol=1e-12)
+
+
+def test_gradcheck_through_joints_and_link_parameters():
+    tree = bat_wing("R")
+    q = 0.3 * torch.randn(2, tree.n_joints, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    q.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: tree.point_positions(v), (q,))
+    # link lengths, twists and marker offsets: through torch.func.functional_call on the module
+    names = ("a", "alpha", "offsets")
+    values = tuple(getattr(tree, n).detach().clone().requires_grad_(True) for n in names)
+
+    def fn(*v):
+        return torch.func.functional_call(tree, dict(zip(names, v)), (q.detach(),))
+
+    assert torch.autograd.gradcheck(fn, values)
+
+
+def test_parameter_jacobian_matches_autograd():
+    tree = bat_wing("R")
+    q = 0.3 * torch.randn(2, tree.n_joints, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    fr = tree.frame_index
+    params = [("a", fr("elbow_R_flexion")), ("d", fr("shoulder_R_rotation")), ("alpha", fr("wrist_R_flexion")),
+              ("theta", fr("cmc4_R_spread")), ("origin_x", fr("shoulder_R_flap")),
+              ("offset_y", tree.point_index("tip5_R"))]
+    _, jac = tree.parameter_jacobian(q, params)
+    names = ["a", "d", "alpha", "theta", "origin_xyz", "offsets"]
+    values = {n: getattr(tree, n).detach().clone() for n in names}
+    auto = torch.func.jacrev(lambda v: torch.func.functional_call(tree, v, (q,)))(values)
+    slots = {"origin_x": ("origin_xyz", 0), "offset_y": ("offsets", 1)}
+    for k, (kind, index) in enumerate(params):
+        name, col = slots.get(kind, (kind, None))
+        expected = auto[name][..., index] if col is None else auto[name][..., index, col]
+        torch.testing.assert_close(jac[..., k], expected, rtol=0, atol=1e-12, msg=f"{kind} {index}")
+
+
+def test_whole_bat_tree_is_batched_without_a_loop_over_configurations():
+    tree = bat_skeleton()
+    assert tree.n_joints == 6 + 1 + 2 * 17 + 2 * 4
+    q = torch.zeros(4, 3, tree.n_joints, dtype=torch.float64)
+    assert tree.forward_kinematics(q).shape == (4, 3, tree.n_frames, 4, 4)
+    assert tree.point_positions(q).shape == (4, 3, len(tree.point_names), 3)
+
+
+def test_floating_base_rows_translate_and_rotate_as_named():
+    tree = bat_skeleton(legs=(), tail=False)
+    values = {j: 0.0 for j in tree.joint_names}
+    values.update(body_x=1.0, body_y=2.0, body_z=3.0)
+    pose = tree.forward_kinematics(tree.joint_vector(values), frames=["thorax"])[0]
+    torch.testing.assert_close(pose[:3, 3], torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+    torch.testing.assert_close(pose[:3, :3], torch.eye(3, dtype=torch.float64), rtol=0, atol=1e-14)
+    values.update(body_yaw=0.5, body_pitch=-0.2, body_roll=0.3)
+    pose = tree.forward_kinematics(tree.joint_vector(values), frames=["thorax"])[0]
+    expected = rpy_to_matrix(torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64))
+    torch.testing.assert_close(pose[:3, :3], expected, rtol=0, atol=1e-14)
+
+
+def test_rpy_round_trip_and_rigid_inverse():
+    rpy = torch.tensor([[0.3, -0.4, 2.0], [-1.0, 1.2, -2.5]], dtype=torch.float64)
+    torch.testing.assert_close(matrix_to_rpy(rpy_to_matrix(rpy)), rpy)
+    pose = dh_standard(*(torch.tensor(v, dtype=torch.float64) for v in (0.3, 0.1, 0.2, -0.7)))
+    torch.testing.assert_close(inverse(pose) @ pose, torch.eye(4, dtype=torch.float64), rtol=0, atol=1e-15)
+
+
+def test_bad_trees_and_joint_vectors_are_named():
+    with pytest.raises(ValueError, match="names parent 'ghost'"):
+        KinematicTree([Link("a", parent="ghost")])
+    with pytest.raises(ValueError, match="cycle"):
+        KinematicTree([Link("a", parent="b"), Link("b", parent="a")])
+    with pytest.raises(ValueError, match="two links are named"):
+        KinematicTree([Link("a"), Link("a")])
+    tree = planar_arm()
+    with pytest.raises(ValueError, match="needs 2 values"):
+        tree.point_positions(torch.zeros(3, 5))
+    with pytest.raises(ValueError, match="no point named 'nose'"):
+        tree.point_positions(torch.zeros(2), ["nose"])
+    with pytest.raises(ValueError, match="limits"):
+        DHJoint("bad", lower=1.0, upper=0.0)
+    with pytest.raises(ValueError, match="type must be"):
+        DHJoint("bad", "spherical")
