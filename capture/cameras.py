@@ -50,9 +50,13 @@ def rotation_vector(matrix) -> np.ndarray:
 
 
 def rotation_angle_deg(a, b) -> float:
-    """Angle in degrees of the rotation taking ``b`` to ``a`` (3x3 matrices)."""
-    cos = (np.trace(np.asarray(a) @ np.asarray(b).T) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    """Angle in degrees of the rotation taking ``b`` to ``a`` (3x3 matrices).
+
+    ``atan2(sin, cos)`` rather than ``arccos`` of the trace: exact for small angles too."""
+    M = np.asarray(a, dtype=np.float64) @ np.asarray(b, dtype=np.float64).T
+    sin = 0.5 * np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    cos = 0.5 * (np.trace(M) - 1)
+    return float(np.degrees(np.arctan2(sin, cos)))
 
 
 def project_points(points, matrix, distortions, rotation, translation) -> np.ndarray:

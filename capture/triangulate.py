@@ -127,7 +127,7 @@ def triangulate(rig: CameraRig, pixels, *, threshold: float | None = None, min_v
             best_cam = np.full(bad.size, -1)
             for c in range(C):
                 trial = used[:, bad].copy()
-                can = trial[c]
+                can = trial[c].copy()  # a copy: the row is cleared next
                 if not can.any():
                     continue
                 trial[c] = False
