@@ -94,18 +94,21 @@ def split_rhat(samples) -> torch.Tensor:
 
 
 def summarize(samples, *, accept_prob=None, divergences=None, seconds: float | None = None) -> dict:
-    """A JSON-ready summary: ``ess_min``, ``ess_median``, ``rhat_max``, ``draws``, ``chains`` and,
+    """A JSON-ready summary: ``ess_min``, ``ess_median``, ``rhat_max`` (over the coordinates that
+    moved; ``None`` when none did), ``frozen_dims`` (how many never moved), ``draws``, ``chains`` and,
     when given, ``acceptance`` (mean of ``accept_prob``), ``divergences`` (their total),
     ``seconds`` and ``ess_per_second``."""
     ess = effective_sample_size(samples).reshape(-1)
     rhat = split_rhat(samples).reshape(-1)
     shape = tuple(samples.shape)
+    moving = ~torch.isnan(ess)  # coordinates that never moved have no ESS or R-hat
     report = {
         "chains": int(shape[0]),
         "draws": int(shape[1]),
-        "ess_min": float(torch.nan_to_num(ess, nan=math.inf).min()),
-        "ess_median": float(ess.nanmedian()),
-        "rhat_max": float(torch.nan_to_num(rhat, nan=-math.inf).max()),
+        "ess_min": float(ess[moving].min()) if moving.any() else None,
+        "ess_median": float(ess[moving].median()) if moving.any() else None,
+        "rhat_max": float(rhat[moving].max()) if moving.any() else None,
+        "frozen_dims": int((~moving).sum()),
     }
     if accept_prob is not None:
         report["acceptance"] = float(torch.as_tensor(accept_prob, dtype=torch.float64).mean())
@@ -113,5 +116,6 @@ def summarize(samples, *, accept_prob=None, divergences=None, seconds: float | N
         report["divergences"] = int(torch.as_tensor(divergences).sum())
     if seconds is not None:
         report["seconds"] = float(seconds)
-        report["ess_per_second"] = report["ess_min"] / seconds if seconds > 0 else math.inf
+        if report["ess_min"] is not None and seconds > 0:
+            report["ess_per_second"] = report["ess_min"] / seconds
     return report

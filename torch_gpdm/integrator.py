@@ -16,7 +16,8 @@ other chains; the kernel (:mod:`torch_gpdm.hmc`) then rejects its proposal.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 
