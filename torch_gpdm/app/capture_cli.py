@@ -1,0 +1,236 @@
+"""``torch-gpdm capture``: drive the sync dongle and detect markers in a recording session.
+
+* ``capture sync --port PORT``: check the Genlock Dongle (``/``), set the cameras' clock, power
+  them on, record for ``--seconds``, stop; every command is logged with a host timestamp into the
+  session (``--session DIR`` writes ``DIR/sync_log.json``). ``--dry-run`` runs the same sequence
+  against a simulated dongle behind a pseudo-terminal instead of ``PORT``.
+* ``capture detect SESSION``: threshold + LoG marker detection in every frame set, written as a
+  detection table (CSV) with a JSON report.
+
+``capture calibrate`` and ``capture triangulate`` come from ``capture_rig_cli`` when present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger("torch_gpdm.capture")
+
+ACTIONS = ("record", "version", "power-on", "power-off", "start", "stop", "set-clock")
+
+
+def _error(args, error: Exception) -> int:
+    print(f"torch-gpdm capture {args.capture_command}: error: {error}", file=sys.stderr)
+    return 2
+
+
+def _simulated_port(stack):
+    """A simulated dongle for ``--dry-run``: a pseudo-terminal where there are some, else a URL."""
+    from capture.simulated import PtyGenlock
+
+    if hasattr(os, "openpty"):
+        simulated = stack.enter_context(PtyGenlock())
+        return simulated.port, simulated.device
+    return "genlock://", None
+
+
+def _run_action(dongle, args) -> None:
+    if args.action == "record":
+        dongle.record(args.seconds, warmup=args.warmup, set_clock=not args.no_clock, power_off=args.power_off)
+        return
+    if args.action == "version":
+        dongle.version()
+        return
+    {"power-on": dongle.power_on, "power-off": dongle.power_off, "start": dongle.start_recording,
+     "stop": dongle.stop_recording, "set-clock": dongle.set_clock}[args.action]()
+
+
+def cmd_sync(args) -> int:
+    import contextlib
+
+    from capture.errors import CaptureError
+    from capture.io import write_json
+    from capture.sync import SYNC_LOG_NAME, GenlockDongle
+
+    if args.port is None and not args.dry_run:
+        return _error(args, ValueError("--port is required (or --dry-run for a simulated dongle)"))
+    if args.seconds < 0 or args.warmup < 0:
+        return _error(args, ValueError(f"--seconds and --warmup must be >= 0, got {args.seconds}, {args.warmup}"))
+    device = None
+    try:
+        with contextlib.ExitStack() as stack:
+            port = args.port
+            if args.dry_run:
+                port, device = _simulated_port(stack)
+                log.info("dry run: simulated Genlock Dongle on %s instead of %s", port, args.port)
+            dongle = stack.enter_context(GenlockDongle(port, timeout=args.timeout))
+            try:
+                _run_action(dongle, args)
+            finally:  # the log is kept even when the port failed part way
+                commands = dongle.log
+                log_path = None
+                if args.session is not None:
+                    log_path = commands.save(Path(args.session) / SYNC_LOG_NAME)
+                elif args.log is not None:
+                    log_path = commands.save(args.log)
+            if device is None and args.dry_run:
+                device = dongle.serial.device
+    except CaptureError as error:
+        return _error(args, error)
+    version = next((r.reply for r in commands if r.command == "/" and r.reply), None)
+    report = {"port": args.port, "dry_run": args.dry_run, "simulated_port": port if args.dry_run else None,
+              "action": args.action, "firmware": version, "commands": commands.as_dicts(),
+              "recordings": [{"start": a, "stop": b, "seconds": None if b is None else b - a}
+                             for a, b in commands.recordings()],
+              "log": None if log_path is None else str(log_path)}
+    if device is not None:
+        report["simulated_device"] = {"powered": device.powered, "recording": device.recording,
+                                      "received": device.commands}
+    if args.report is not None:
+        write_json(args.report, report)
+    where = f"simulated dongle ({port})" if args.dry_run else port
+    print(f"sync {args.action}: sent {len(commands)} command(s) to {where}"
+          + (f", firmware {version}" if version else "") + (f"; wrote {log_path}" if log_path else ""))
+    return 0
+
+
+def _frames(text: str | None):
+    if text is None:
+        return None
+    try:
+        start, stop = (int(part) if part else None for part in text.split(":"))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"--frames takes START:STOP, got {text!r}") from error
+    return (start, stop)
+
+
+def _background(source, count: int):
+    """Median of ``count`` frames spread over the whole recording (bounded memory)."""
+    import numpy as np
+
+    from capture.detect import median_background
+
+    indices = np.unique(np.linspace(0, len(source) - 1, min(count, len(source))).round().astype(int))
+    return median_background(source.read(int(k)) for k in indices)
+
+
+def cmd_detect(args) -> int:
+    from capture.detect import DetectionTable, MarkerDetector
+    from capture.errors import CaptureError
+    from capture.io import write_json
+    from capture.session import Session
+
+    if args.every < 1 or args.background_frames < 1:
+        return _error(args, ValueError(f"--every and --background-frames must be >= 1, got {args.every}, "
+                                       f"{args.background_frames}"))
+    start_time = time.perf_counter()
+    try:
+        session = Session.load(args.session)
+        try:
+            names = args.cameras or session.names
+            for name in names:
+                session.camera(name)  # a KeyError naming the cameras there are
+            span = session.frame_range
+            first, last = args.frames if args.frames is not None else (None, None)
+            first = span.start if first is None else max(first, span.start)
+            last = span.stop if last is None else min(last, span.stop)
+            if last <= first:
+                raise ValueError(f"session {session.name}: no frames in {first}..{last - 1} "
+                                 f"(the session spans {span.start}..{span.stop - 1})")
+            detectors = {}
+            for name in names:
+                background = _background(session.sources[name], args.background_frames) \
+                    if args.background == "median" else None
+                detectors[name] = MarkerDetector(sigma=args.sigma, min_area=args.min_area, max_area=args.max_area,
+                                                 background=background)
+            table = DetectionTable(list(names))
+            iterator = session.frame_sets(first, last, args.every, cameras=names)
+            if args.progress:
+                from tqdm.auto import tqdm
+
+                iterator = tqdm(iterator, total=len(range(first, last, args.every)), desc="detecting",
+                                unit="frame set")
+            frames = merged = 0
+            detect_seconds = 0.0
+            for index, images in iterator:
+                for name, image in images.items():
+                    tick = time.perf_counter()
+                    blobs = detectors[name].detect(image)
+                    detect_seconds += time.perf_counter() - tick
+                    merged += int(blobs.merged.sum())
+                    table.add(name, index, blobs)
+                frames += 1
+            frame_counts = None
+            if session.sync_log_path is not None:
+                frame_counts = {n: c.as_dict() for n, c in session.check_frame_counts().items()}
+        finally:
+            session.close()
+    except (CaptureError, KeyError) as error:
+        return _error(args, error)
+    out = args.out if args.out is not None else session.root / "detections.csv"
+    table.save_csv(out)
+    counts = table.counts()
+    report = {"session": str(args.session), "output": str(out), "cameras": list(names),
+              "frames": {"first": first, "stop": last, "step": args.every, "processed": frames},
+              "detections": counts, "per_frame": {n: counts[n] / max(frames, 1) for n in names},
+              "merged": merged, "detector": {"sigma": args.sigma, "min_area": args.min_area,
+                                             "max_area": args.max_area, "background": args.background},
+              "ms_per_camera_frame": 1000 * detect_seconds / max(frames * len(names), 1),
+              "seconds": time.perf_counter() - start_time}
+    if frame_counts is not None:
+        report["frame_counts"] = frame_counts
+    report_path = args.report if args.report is not None else out.with_name(out.stem + ".report.json")
+    write_json(report_path, report)
+    print(f"detected {len(table)} markers in {frames} frame sets x {len(names)} cameras "
+          f"({', '.join(f'{n}: {counts[n] / max(frames, 1):.1f}/frame' for n in names)}); "
+          f"wrote {out} and {report_path}")
+    return 0
+
+
+def register(commands) -> None:
+    """Add the ``capture`` command and its subcommands to the top-level sub-parsers."""
+    capture = commands.add_parser("capture", help="synchronized multi-camera capture: sync, detect, "
+                                                  "calibrate, triangulate")
+    sub = capture.add_subparsers(dest="capture_command", required=True)
+
+    sync = sub.add_parser("sync", help="drive the Genlock Dongle (57600 8N1): record, power, clock")
+    sync.add_argument("--port", help="serial port of the dongle (/dev/ttyUSB0, COM3) or a pyserial URL")
+    sync.add_argument("--dry-run", action="store_true",
+                      help="run against a simulated dongle (pseudo-terminal) instead of PORT")
+    sync.add_argument("--action", choices=ACTIONS, default="record",
+                      help="what to do (default record: version, clock, power on, warm-up, SY1, wait, SY0)")
+    sync.add_argument("--seconds", type=float, default=10.0, help="recording length (default 10 s)")
+    sync.add_argument("--warmup", type=float, default=3.0, help="wait after power-on (default 3 s)")
+    sync.add_argument("--no-clock", action="store_true", help="do not set the cameras' clock")
+    sync.add_argument("--power-off", action="store_true", help="power the cameras off at the end")
+    sync.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for the reply to '/'")
+    sync.add_argument("--session", type=Path, help="session folder: write the command log there (sync_log.json)")
+    sync.add_argument("--log", type=Path, help="command log JSON to write (without --session)")
+    sync.add_argument("--report", type=Path, help="JSON report to write")
+    sync.set_defaults(run=cmd_sync)
+
+    detect = sub.add_parser("detect", help="white-marker detection (threshold + LoG) in every frame set")
+    detect.add_argument("session", type=Path, help="session folder or manifest")
+    detect.add_argument("--out", type=Path, help="detection table CSV (default SESSION/detections.csv)")
+    detect.add_argument("--report", type=Path, help="JSON report (default beside --out)")
+    detect.add_argument("--sigma", type=float, default=2.0, help="LoG scale, about the marker radius (px)")
+    detect.add_argument("--min-area", type=int, default=3, help="drop blobs with fewer pixels (default 3)")
+    detect.add_argument("--max-area", type=int, help="drop blobs with more pixels (glare)")
+    detect.add_argument("--background", choices=("median", "none"), default="median",
+                        help="subtract the LoG of a per-camera median background (default) or nothing")
+    detect.add_argument("--background-frames", type=int, default=25,
+                        help="frames spread over the video for the median background (default 25)")
+    detect.add_argument("--frames", type=_frames, help="session frame range START:STOP")
+    detect.add_argument("--every", type=int, default=1, help="every n-th frame set (default 1)")
+    detect.add_argument("--cameras", nargs="+", help="only these cameras")
+    detect.add_argument("--progress", action="store_true", help="show a progress bar")
+    detect.set_defaults(run=cmd_detect)
+
+    if importlib.util.find_spec(f"{__package__}.capture_rig_cli") is not None:
+        importlib.import_module(f"{__package__}.capture_rig_cli").add_subcommands(sub)
