@@ -121,3 +121,47 @@ def test_audio_inside_a_video_needs_ffmpeg_and_says_so(tmp_path, monkeypatch):
     monkeypatch.setattr("shutil.which", lambda name: None)
     with pytest.raises(CaptureError, match=r"GOPR0001\.MP4.*OpenCV does not read audio.*WAV"):
         read_audio(video)
+
+
+def test_flash_offsets_then_subframe_shift_align_detections_across_cameras(tmp_path):
+    """End to end: every camera films the same scene with its own delay (known), so after the
+    flash offsets (integer frames through the frame sets, the fraction through ``shift_tracks``)
+    the marker tracks of all cameras must coincide."""
+    from capture.detect import MarkerDetector, median_background
+    from capture.session import shift_tracks
+
+    lags = {"cam0": 0.0, "cam1": 2.4, "cam2": -1.7}
+    yy, xx = np.mgrid[0:96, 0:128].astype(np.float64)
+    rng = np.random.default_rng(11)
+    cameras = []
+    for name, lag in lags.items():
+        frames = []
+        for k in range(50):
+            lit = max(0.0, min(k + 1, 6 + lag) - max(k, 5 + lag))  # a one-frame flash at world time 5
+            t = k - lag
+            cx, cy = 10 + 2.5 * t, 48 + 0.8 * t
+            marker = 170 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 8.0) * (t > 14)
+            image = 40 + 150 * lit + marker + rng.normal(0, 1.5, xx.shape)
+            frames.append(np.clip(np.rint(image), 0, 255).astype(np.uint8))
+        cameras.append(CameraSpec(name, [write_video(tmp_path / f"{name}.mkv", frames, FPS)]))
+    session = Session(tmp_path, cameras)
+    offsets = offsets_from_flash(session, stop=12)
+    for spec in session.cameras:
+        assert offsets[spec.name] == pytest.approx(lags[spec.name], abs=0.02)
+        spec.offset, spec.subframe = split_offset(offsets[spec.name])
+    detectors = {n: MarkerDetector(background=median_background(f for _, f in s.frames(0, None, 3)))
+                 for n, s in session.sources.items()}
+    tracks = {n: [] for n in session.names}
+    for index, images in session.frame_sets():
+        found = {n: detectors[n].detect(image).xy for n, image in images.items()}
+        if index > 20 and all(len(xy) == 1 for xy in found.values()):
+            for n in session.names:
+                tracks[n].append(found[n])
+    assert len(tracks["cam0"]) > 15
+    aligned = {n: shift_tracks(np.stack(t), session.camera(n).subframe) for n, t in tracks.items()}
+    for name in ("cam1", "cam2"):
+        gap = np.linalg.norm(aligned[name] - aligned["cam0"], axis=-1)
+        raw = np.linalg.norm(np.stack(tracks[name]) - np.stack(tracks["cam0"]), axis=-1)
+        assert np.nanmedian(gap) < 0.15  # aligned to well under a pixel
+        assert np.median(raw) > 0.7  # without the sub-frame shift they are visibly apart
+    session.close()
