@@ -71,7 +71,7 @@ def marker_session(root, n_frames=12, size=(96, 128)):
 
 def test_detect_writes_a_table_matching_the_rendered_markers_and_a_report(tmp_path, capsys):
     truth = marker_session(tmp_path)
-    code = main(["capture", "detect", str(tmp_path), "--progress", "--background-frames", "12"])
+    code = main(["capture", "detect", str(tmp_path), "--progress", "--background-frames", "12", "--timing"])
     assert code == 0
     assert "wrote" in capsys.readouterr().out
     with open(tmp_path / "detections.csv", newline="") as stream:
@@ -84,6 +84,7 @@ def test_detect_writes_a_table_matching_the_rendered_markers_and_a_report(tmp_pa
     assert report["detections"] == {"left": 12, "right": 12}
     assert report["frames"]["processed"] == 12 and report["merged"] == 0
     assert report["ms_per_camera_frame"] > 0
+    assert report["timing"]["left"]["dropped"] == 0 and report["timing"]["right"]["frames"] == 12
 
 
 def test_detect_range_cameras_and_errors(tmp_path, capsys):

@@ -63,6 +63,15 @@ def test_write_video_round_trips_exactly_and_never_leaves_a_partial_file(tmp_pat
         write_video(tmp_path / "float.mkv", [np.zeros((H, W))], 120.0)
 
 
+def test_random_access_lands_on_the_right_frame_in_an_inter_frame_codec(tmp_path):
+    # mp4v predicts frames from keyframes: a seek must still return the frame asked for
+    path = write_video(tmp_path / "lossy.mp4", [np.full((H, W), 5 * k, np.uint8) for k in range(50)], 120.0,
+                       codec="mp4v")
+    with VideoSource(path) as source:
+        for k in (37, 3, 25, 49, 12, 13, 0, 26, 48, 11):
+            assert round(float(np.median(source[k])) / 5) == k
+
+
 def make_gopro_folder(folder, chapters, recording=1, start_value=0, hero5=False):
     """GoPro chapter files of one recording: ``chapters`` frame counts, numbered continuously."""
     paths, value = [], start_value

@@ -169,6 +169,7 @@ def cmd_detect(args) -> int:
             frame_counts = None
             if session.sync_log_path is not None:
                 frame_counts = {n: c.as_dict() for n, c in session.check_frame_counts().items()}
+            timing = {n: t.as_dict() for n, t in session.timing().items() if n in names} if args.timing else None
         finally:
             session.close()
     except (CaptureError, KeyError) as error:
@@ -185,6 +186,8 @@ def cmd_detect(args) -> int:
               "seconds": time.perf_counter() - start_time}
     if frame_counts is not None:
         report["frame_counts"] = frame_counts
+    if timing is not None:
+        report["timing"] = timing
     report_path = args.report if args.report is not None else out.with_name(out.stem + ".report.json")
     write_json(report_path, report)
     print(f"detected {len(table)} markers in {frames} frame sets x {len(names)} cameras "
@@ -229,6 +232,8 @@ def register(commands) -> None:
     detect.add_argument("--frames", type=_frames, help="session frame range START:STOP")
     detect.add_argument("--every", type=int, default=1, help="every n-th frame set (default 1)")
     detect.add_argument("--cameras", nargs="+", help="only these cameras")
+    detect.add_argument("--timing", action="store_true",
+                        help="also report dropped / duplicated frames from the videos' timestamps")
     detect.add_argument("--progress", action="store_true", help="show a progress bar")
     detect.set_defaults(run=cmd_detect)
 
