@@ -10,7 +10,10 @@ the 3-D points that explain them:
    reproject worse than ``reprojection_px`` are dropped (worst first);
 3. candidates are accepted greedily, most views first, then smallest error; a detection already
    taken is not used again, so a blob that holds two touching markers (a merged blob) serves the
-   first point and the second point is triangulated from its remaining views, if it has two.
+   first point and the second point is triangulated from its remaining views, if it has two;
+4. if detections that some candidate explains are left over, the greedy pass is rerun with each
+   leading candidate forced first, and the selection explaining the most detections (then with the
+   smallest total error) wins.
 
 A point is *ambiguous* when a rejected candidate with as many views, sharing one of its
 detections, fits almost as well (within ``ambiguity_ratio`` of its error): typically two markers on
@@ -116,6 +119,30 @@ def _as_pixels(detections, n_cameras: int) -> list[np.ndarray]:
     return out
 
 
+_MAX_RESTARTS = 24
+
+
+def _greedy(ranked, solver: _Solver, min_views: int, reprojection_px: float):
+    """Accept candidates in order; a detection already taken is not used again."""
+    taken: set[tuple[int, int]] = set()
+    accepted = []
+    for views, X, errors in ranked:
+        free = {c: k for c, k in views.items() if (c, k) not in taken}
+        if len(free) < min_views:
+            continue
+        if len(free) < len(views):
+            X, errors = solver.solve(free)
+            if max(errors.values()) > reprojection_px:
+                continue
+        accepted.append((free, X, errors, views))
+        taken.update(free.items())
+    return accepted, taken
+
+
+def _total_error(accepted) -> float:
+    return float(sum(sum(errors.values()) for _, _, errors, _ in accepted))
+
+
 def match_frame(rig: CameraRig, detections, *, epipolar_px: float = 3.0, reprojection_px: float = 3.0,
                 min_views: int = 2, ambiguity_ratio: float = 1.5) -> FrameMatches:
     """Match one frame's detections across the cameras of ``rig``.
@@ -164,18 +191,19 @@ def match_frame(rig: CameraRig, detections, *, epipolar_px: float = 3.0, reproje
                     continue
                 candidates.setdefault(frozenset(views.items()), (views, X, errors))
     ranked = sorted(candidates.values(), key=lambda v: (-len(v[0]), float(np.mean(list(v[2].values())))))
-    taken: set[tuple[int, int]] = set()
-    accepted = []
-    for views, X, errors in ranked:
-        free = {c: k for c, k in views.items() if (c, k) not in taken}
-        if len(free) < min_views:
-            continue
-        if len(free) < len(views):
-            X, errors = solver.solve(free)
-            if max(errors.values()) > reprojection_px:
-                continue
-        accepted.append((free, X, errors, views))
-        taken.update(free.items())
+    accepted, taken = _greedy(ranked, solver, min_views, reprojection_px)
+    explainable = set().union(*(v[0].items() for v in ranked)) if ranked else set()
+    if explainable - taken:
+        # Some detections that a candidate explains were left over: an early wrong pick (two merged
+        # views and two opposite cameras fit a wrong pairing too) can block two right ones. Try
+        # each leading candidate first and keep the choice that explains the most detections.
+        best = (len(taken), -_total_error(accepted))
+        for first in ranked[1:_MAX_RESTARTS]:
+            trial, trial_taken = _greedy([first] + [v for v in ranked if v is not first], solver, min_views,
+                                         reprojection_px)
+            score = (len(trial_taken), -_total_error(trial))
+            if score > best:
+                best, accepted, taken = score, trial, trial_taken
     P = len(accepted)
     points = np.full((P, 3), np.nan)
     view_index = np.full((C, P), -1, dtype=np.int64)

@@ -231,7 +231,7 @@ class MarkerTrajectories:
 
 
 def _number(value: float) -> str:
-    return "NaN" if math.isnan(value) else repr(round(float(value), 9))
+    return "NaN" if math.isnan(value) else f"{float(value):.12g}"  # 12 significant digits
 
 
 def write_markers_csv(path, names: list[str], points) -> Path:
