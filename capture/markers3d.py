@@ -15,6 +15,7 @@ Both return ``MarkerTrajectories`` (NaN where a marker is missing) and a JSON-re
 from __future__ import annotations
 
 import logging
+from itertools import pairwise
 
 import numpy as np
 
@@ -58,6 +59,19 @@ def trajectory_report(result: MarkerTrajectories, used=None) -> dict:
     return report
 
 
+def _typical_step(points_per_frame) -> float:
+    """A gate for ``link_tracks``: 1.5 x the 95th percentile of each point's distance to the nearest
+    point of the next frame (that distance is the marker's own move while markers are farther apart
+    than they move per frame); 1.0 if there is nothing to measure."""
+    steps = []
+    for a, b in pairwise(points_per_frame):
+        if len(a) and len(b):
+            steps.append(np.linalg.norm(a[:, None] - b[None], axis=-1).min(axis=1))
+    steps = np.concatenate(steps) if steps else np.zeros(0)
+    steps = steps[np.isfinite(steps)]
+    return 1.5 * float(np.percentile(steps, 95)) if steps.size and np.percentile(steps, 95) > 0 else 1.0
+
+
 def triangulate_labels(rig: CameraRig, labels, *, threshold: float | None = 10.0, min_views: int = 2,
                        frame_rate: float | None = None, subframes=None) -> tuple[MarkerTrajectories, dict]:
     """Triangulate a hand-labelled correspondence file (``labels.read_labels``) seen by ``rig``.
@@ -98,8 +112,8 @@ def reconstruct_markers(rig: CameraRig, detections, *, frames=None, epipolar_px:
         detections: a ``detect.DetectionTable`` (its ``points(frame, camera)`` are used).
         frames: the session frames to reconstruct (default: every frame in the table), in order.
         epipolar_px, reprojection_px, min_views: passed to ``match_frame``.
-        max_step: largest frame-to-frame move of a marker (calibration units); default: 5 % of the
-            spread of all matched points.
+        max_step: largest frame-to-frame move of a marker (calibration units); default: 1.5 x the
+            95th percentile of the points' nearest-neighbour distances to the next frame.
         max_gap, min_length: passed to ``link_tracks``.
         names: names for the tracks in order of appearance (default ``marker01`` ...).
     """
@@ -116,8 +130,7 @@ def reconstruct_markers(rig: CameraRig, detections, *, frames=None, epipolar_px:
         matches.append(found)
     everything = np.concatenate([m.points for m in matches]) if matches else np.zeros((0, 3))
     if max_step is None:
-        spread = float(np.linalg.norm(np.ptp(everything, axis=0))) if len(everything) > 1 else 1.0
-        max_step = 0.05 * spread if spread > 0 else 1.0
+        max_step = _typical_step([m.points for m in matches])
     tracks = link_tracks([m.points for m in matches], max_step=max_step, max_gap=max_gap, min_length=min_length)
     T, K = tracks.shape[:2]
     if names is None:

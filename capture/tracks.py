@@ -41,9 +41,11 @@ def link_tracks(points_per_frame, *, max_step: float, max_gap: int = 2, min_leng
         if live and len(points):
             predictions = np.stack([_predict(tracks[k], t) for k in live])
             cost = np.linalg.norm(predictions[:, None] - points[None], axis=-1)
-            rows, cols = linear_sum_assignment(np.where(cost <= max_step, cost, 1e12))
+            # a track of one point has no velocity yet: its prediction is cruder, so its gate is wider
+            gate = np.array([max_step * (2.0 if len(tracks[k]["points"]) == 1 else 1.0) for k in live])[:, None]
+            rows, cols = linear_sum_assignment(np.where(cost <= gate, cost, 1e12))
             for r, c in zip(rows, cols):
-                if cost[r, c] <= max_step:
+                if cost[r, c] <= gate[r, 0]:
                     track = tracks[live[r]]
                     track["points"][t] = points[c]
                     track["last"] = t

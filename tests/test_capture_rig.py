@@ -105,6 +105,7 @@ def test_cli_triangulate_writes_csv_npz_and_report(scene, tmp_path):
     assert args.run(args) == 0
     report = json.loads((tmp_path / "markers.report.json").read_text())
     assert report["route"] == "automatic" and report["frames"] == T
+    assert report["markers"] == M  # the default linking gate keeps each marker in one track
     written = MarkerTrajectories.load_npz(tmp_path / "m.npz")
     from_csv = MarkerTrajectories.load_csv(out)
     np.testing.assert_allclose(from_csv.points, written.points, atol=1e-8, equal_nan=True)

@@ -96,7 +96,8 @@ def cmd_triangulate(args) -> int:
         else:
             table = _detections(args, session)
             result, report = reconstruct_markers(rig, table, epipolar_px=args.epipolar_px,
-                                                 reprojection_px=args.threshold, frame_rate=session.fps,
+                                                 reprojection_px=args.threshold, max_step=args.max_step,
+                                                 frame_rate=session.fps,
                                                  progress=args.progress)
     finally:
         session.close()
@@ -151,6 +152,9 @@ def add_subcommands(capture_subparsers) -> None:
                                                  "skips automatic matching")
     tri.add_argument("--threshold", type=float, default=3.0, help="largest reprojection error kept, px (default 3)")
     tri.add_argument("--epipolar-px", type=float, default=3.0, help="largest epipolar distance of a match, px")
+    tri.add_argument("--max-step", type=float,
+                     help="largest move of a marker between frames, calibration units (default: from the "
+                          "points' frame-to-frame nearest-neighbour distances)")
     tri.add_argument("--sigma", type=float, default=2.0, help="marker detector scale when detecting now, px")
     tri.add_argument("--npz", type=Path, help="also write the trajectories (with errors) as NPZ")
     tri.add_argument("--report", type=Path, help="JSON report (default beside --out)")
