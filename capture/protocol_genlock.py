@@ -68,7 +68,8 @@ class Serial(SerialBase):
     def write(self, data):
         self._check()
         data = bytes(data)
-        reply = self.device.feed(data)
+        line = (self._baudrate, self._bytesize, self._parity, self._stopbits)
+        reply = self.device.receive(data, line)
         if reply:
             with self._ready:
                 self._incoming += reply
@@ -98,7 +99,8 @@ class Serial(SerialBase):
         self._check()
 
     def flush(self):
-        self._check()
+        if self.is_open:  # io's close() flushes too; a closed (or unplugged-then-closed) port has nothing to send
+            self._check()
 
     def _update_rts_state(self):
         pass

@@ -1,6 +1,7 @@
 """A simulated Genlock Dongle, for tests and dry runs, on two transports.
 
-``SimulatedGenlock`` is the device: it parses the serial line the way the MewPro Genlock Dongle
+``SimulatedGenlock`` is the device: at 57600 baud 8N1 only (other line settings give it garbage,
+as a UART would, and it stays silent), it parses the serial line the way the MewPro Genlock Dongle
 firmware does (``checkCommands`` in ``d_BacpacCommands.ino``): spaces are skipped, ``\\r`` or
 ``\\n`` ends a command, ``@`` powers on and echoes ``@`` to the MewPros on the line, ``/`` prints
 the version, ``&`` toggles debug messages; ``SY1``/``SY0``/``PW0``/``TM...`` are relayed without
@@ -31,6 +32,8 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 FIRMWARE_VERSION = "2015042600"
+#: the dongle's serial line: baud rate, data bits, parity, stop bits (57600 8N1)
+LINE_SETTINGS = (57600, 8, "N", 1)
 
 
 class SimulatedGenlock:
@@ -51,6 +54,7 @@ class SimulatedGenlock:
         self.clock: _dt.datetime | None = None
         self.received: list[tuple[float, str]] = []
         self.recordings: list[tuple[float, float | None]] = []  # (start, stop) host times
+        self.garbled = 0  # bytes that arrived at the wrong line settings
         self._line = bytearray()
         self._discard_line = False
         self._lock = threading.Lock()
@@ -61,8 +65,17 @@ class SimulatedGenlock:
     def _debug(self, text: str) -> bytes:
         return self._say(text) if self.debug else b""
 
+    def receive(self, data: bytes, line: tuple) -> bytes:
+        """Bytes arriving with the host's line settings ``(baudrate, bytesize, parity, stopbits)``:
+        at anything but 57600 8N1 the UART reads garbage, so nothing is understood or answered."""
+        if tuple(line) != LINE_SETTINGS:
+            self.garbled += len(data)
+            log.debug("simulated dongle: %d byte(s) at %s instead of %s are garbage", len(data), line, LINE_SETTINGS)
+            return b""
+        return self.feed(data)
+
     def feed(self, data: bytes) -> bytes:
-        """Process bytes written to the dongle; return the bytes it writes back."""
+        """Process bytes written to the dongle at the right line settings; return its reply bytes."""
         out = bytearray()
         with self._lock:
             for byte in data:
@@ -163,12 +176,26 @@ class PtyGenlock:
                 return
             if not data:
                 return
-            reply = self.device.feed(data)
+            reply = self.device.receive(data, self._line_settings())
             if reply:
                 try:
                     os.write(self._master, reply)
                 except OSError:
                     return
+
+    def _line_settings(self) -> tuple:
+        """The terminal's settings as the host set them: ``(baudrate, bytesize, parity, stopbits)``."""
+        import termios
+
+        try:
+            _, _, cflag, _, _, ospeed, _ = termios.tcgetattr(self._slave)
+        except termios.error:
+            return (None, None, None, None)
+        speeds = {getattr(termios, f"B{rate}"): rate for rate in (9600, 19200, 38400, 57600, 115200)
+                  if hasattr(termios, f"B{rate}")}
+        sizes = {termios.CS5: 5, termios.CS6: 6, termios.CS7: 7, termios.CS8: 8}
+        parity = "N" if not cflag & termios.PARENB else ("O" if cflag & termios.PARODD else "E")
+        return (speeds.get(ospeed, ospeed), sizes[cflag & termios.CSIZE], parity, 2 if cflag & termios.CSTOPB else 1)
 
     def unplug(self) -> None:
         """Close the pseudo-terminal under whoever has it open."""

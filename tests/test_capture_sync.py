@@ -173,3 +173,33 @@ def test_unknown_url_scheme_is_a_clear_error():
     with pytest.raises(SyncError, match="unknown genlock"):
         GenlockDongle("genlock://?speed=9").open()
     assert issubclass(serial.SerialException, OSError)  # why SyncError derives from OSError too
+
+
+def test_simulated_dongle_understands_only_57600_8n1_over_url():
+    port = serial.serial_for_url("genlock://", baudrate=9600, timeout=0.2)
+    port.write(b"/\n")
+    assert port.readline() == b""  # garbage at the wrong baud rate: no reply
+    assert port.device.garbled == 2 and port.device.commands == []
+    port.close()
+    port = serial.serial_for_url("genlock://", baudrate=57600, parity=serial.PARITY_EVEN, timeout=0.2)
+    port.write(b"/\n")
+    assert port.readline() == b""
+    port.close()
+    port = serial.serial_for_url("genlock://", baudrate=57600, timeout=0.2)
+    port.write(b"/\n")
+    assert port.readline() == (FIRMWARE_VERSION + "\r\n").encode()
+    port.close()
+
+
+@needs_pty
+def test_simulated_dongle_understands_only_57600_8n1_over_a_pty():
+    with PtyGenlock() as simulated:
+        port = serial.Serial(simulated.port, baudrate=19200, timeout=0.3)
+        port.write(b"/\n")
+        assert port.readline() == b""
+        port.close()
+        assert simulated.device.garbled == 2
+        port = serial.Serial(simulated.port, baudrate=57600, timeout=1.0)
+        port.write(b"/\n")
+        assert port.readline() == (FIRMWARE_VERSION + "\r\n").encode()
+        port.close()
