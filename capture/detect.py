@@ -271,60 +271,68 @@ def _elongation(moments: dict) -> float:
 class DetectionTable:
     """Detections per frame and camera.
 
-    Columns (arrays of equal length ``n``): ``frame`` (session frame index), ``camera`` (name),
-    ``x``, ``y`` (px), ``area``, ``peak``, ``merged``."""
+    One small array per (frame, camera) cell, so a long session stays compact: 40 bytes a
+    detection. The CSV has the columns ``frame`` (session frame index), ``camera`` (name), ``x``,
+    ``y`` (px), ``area``, ``peak``, ``merged``."""
 
     COLUMNS = ("frame", "camera", "x", "y", "area", "peak", "merged")
 
     def __init__(self, cameras: list[str] | None = None):
         self.cameras = list(cameras or [])
-        self._rows: list[tuple] = []
-        self._arrays = None
+        self._cells: dict[tuple[int, str], np.ndarray] = {}  # (n, 5): x, y, area, peak, merged
+        self._count = 0
 
     def add(self, camera: str, frame: int, blobs: Blobs) -> None:
+        """Add one camera's detections in one session frame (again: appended to that cell)."""
         if camera not in self.cameras:
             self.cameras.append(camera)
-        self._arrays = None
-        for (x, y), a, p, m in zip(blobs.xy, blobs.area, blobs.peak, blobs.merged):
-            self._rows.append((int(frame), camera, float(x), float(y), int(a), float(p), bool(m)))
+        if len(blobs):  # like the CSV, the table keeps no empty cells
+            cell = np.column_stack([blobs.xy.reshape(-1, 2), blobs.area, blobs.peak, blobs.merged])
+            self._put(int(frame), camera, cell.astype(np.float64))
+
+    def _put(self, frame: int, camera: str, cell: np.ndarray) -> None:
+        key = (frame, camera)
+        old = self._cells.get(key)
+        self._cells[key] = cell if old is None else np.concatenate([old, cell])
+        self._count += len(cell)
 
     def __len__(self) -> int:
-        return len(self._rows)
-
-    def _index(self):
-        if self._arrays is None:
-            index: dict[tuple[int, str], list[int]] = {}
-            for i, row in enumerate(self._rows):
-                index.setdefault((row[0], row[1]), []).append(i)
-            self._arrays = index
-        return self._arrays
+        return self._count
 
     @property
     def frames(self) -> list[int]:
-        return sorted({row[0] for row in self._rows})
+        """The session frames with at least one detection, in order."""
+        return sorted({frame for frame, _ in self._cells})
+
+    def _cell(self, frame: int, camera: str) -> np.ndarray:
+        return self._cells.get((int(frame), camera), np.zeros((0, 5)))
 
     def points(self, frame: int, camera: str) -> np.ndarray:
         """``(n, 2)`` detections of one camera in one frame."""
-        rows = [self._rows[i] for i in self._index().get((int(frame), camera), [])]
-        return np.array([(r[2], r[3]) for r in rows], dtype=np.float64).reshape(-1, 2)
+        return self._cell(frame, camera)[:, :2].copy()
 
     def merged(self, frame: int, camera: str) -> np.ndarray:
-        rows = [self._rows[i] for i in self._index().get((int(frame), camera), [])]
-        return np.array([r[6] for r in rows], dtype=bool)
+        """``(n,)`` whether each of those detections came from merged markers."""
+        return self._cell(frame, camera)[:, 4].astype(bool)
 
     def frame(self, frame: int) -> dict[str, np.ndarray]:
         """``{camera: (n, 2)}`` for one frame (every camera, possibly empty)."""
         return {cam: self.points(frame, cam) for cam in self.cameras}
 
     def counts(self) -> dict[str, int]:
-        out = {cam: 0 for cam in self.cameras}
-        for row in self._rows:
-            out[row[1]] += 1
+        out = dict.fromkeys(self.cameras, 0)
+        for (_, camera), cell in self._cells.items():
+            out[camera] += len(cell)
         return out
 
+    def _rows(self):
+        for (frame, camera), cell in self._cells.items():
+            for x, y, area, peak, merged in cell:
+                yield [frame, camera, f"{x:.4f}", f"{y:.4f}", int(area), f"{peak:.1f}", int(merged)]
+
     def save_csv(self, path) -> Path:
-        return write_csv(path, list(self.COLUMNS),
-                         ([f, c, f"{x:.4f}", f"{y:.4f}", a, f"{p:.1f}", int(m)] for f, c, x, y, a, p, m in self._rows))
+        """Write the table atomically."""
+        return write_csv(path, list(self.COLUMNS), self._rows())
 
     @classmethod
     def load_csv(cls, path) -> DetectionTable:
@@ -332,14 +340,22 @@ class DetectionTable:
         if not path.is_file():
             raise FileNotFoundError(f"no such file: {path}")
         table = cls()
+        cells: dict[tuple[int, str], list[list[float]]] = {}
         with open(path, newline="") as stream:
             reader = csv.DictReader(stream)
             missing = set(cls.COLUMNS) - set(reader.fieldnames or [])
             if missing:
                 raise ValueError(f"{path}: not a detection table, missing columns {sorted(missing)}")
-            for row in reader:
-                if row["camera"] not in table.cameras:
-                    table.cameras.append(row["camera"])
-                table._rows.append((int(row["frame"]), row["camera"], float(row["x"]), float(row["y"]),
-                                    int(row["area"]), float(row["peak"]), bool(int(row["merged"]))))
+            for line, row in enumerate(reader, start=2):
+                try:
+                    values = [float(row["x"]), float(row["y"]), float(row["area"]), float(row["peak"]),
+                              float(int(row["merged"]))]
+                    key = (int(row["frame"]), row["camera"])
+                except (TypeError, ValueError) as error:
+                    raise ValueError(f"{path}, line {line}: {error}") from None
+                if key[1] not in table.cameras:
+                    table.cameras.append(key[1])
+                cells.setdefault(key, []).append(values)
+        for (frame, camera), values in cells.items():
+            table._put(frame, camera, np.asarray(values, dtype=np.float64).reshape(-1, 5))
         return table

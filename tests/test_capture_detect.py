@@ -189,3 +189,21 @@ def test_detection_table_per_frame_and_camera_round_trips_csv(tmp_path):
     (tmp_path / "other.csv").write_text("a,b\n1,2\n")
     with pytest.raises(ValueError, match="missing columns"):
         DetectionTable.load_csv(tmp_path / "other.csv")
+
+
+def test_detection_table_keeps_only_frames_with_detections_in_memory_and_on_disk(tmp_path):
+    from capture.detect import Blobs
+
+    table = DetectionTable(["a"])
+    table.add("a", 0, Blobs.empty())
+    table.add("a", 1, Blobs(np.array([[1.5, 2.5]]), np.array([7]), np.array([30.0]), np.array([True])))
+    table.add("a", 1, Blobs(np.array([[4.0, 5.0]]), np.array([9]), np.array([40.0]), np.array([False])))
+    assert table.frames == [1] and len(table) == 2
+    np.testing.assert_array_equal(table.points(1, "a"), [[1.5, 2.5], [4.0, 5.0]])
+    assert table.merged(1, "a").tolist() == [True, False]
+    assert table.points(0, "a").shape == (0, 2) and table.points(5, "zzz").shape == (0, 2)
+    again = DetectionTable.load_csv(table.save_csv(tmp_path / "t.csv"))
+    assert again.frames == table.frames and again.merged(1, "a").tolist() == [True, False]
+    (tmp_path / "bad.csv").write_text("frame,camera,x,y,area,peak,merged\n0,a,1.0,oops,3,4,0\n")
+    with pytest.raises(ValueError, match="line 2"):
+        DetectionTable.load_csv(tmp_path / "bad.csv")
