@@ -336,12 +336,17 @@ class Session:
         for index in range(start, stop, step):
             yield index, self.frame_set(index, cameras)
 
-    def timing(self, timestamps: dict | None = None, tolerance: float = 0.5) -> dict[str, TimingReport]:
+    def timing(self, timestamps: dict | None = None, tolerance: float = 0.5,
+               progress: bool = False) -> dict[str, TimingReport]:
         """Per camera: dropped and duplicated frames, from ``timestamps`` ``{camera: (N,) seconds}``
-        (e.g. host capture times) or else from the containers' presentation times."""
+        (e.g. host capture times) or else from the containers' presentation times (every frame
+        is decoded: ``progress`` shows a bar per camera)."""
         out = {}
         for spec in self.cameras:
-            times = timestamps[spec.name] if timestamps is not None else self.sources[spec.name].timestamps()
+            if timestamps is not None and spec.name not in timestamps:
+                raise KeyError(f"no timestamps for camera {spec.name}; given: {', '.join(timestamps)}")
+            times = timestamps[spec.name] if timestamps is not None else \
+                self.sources[spec.name].timestamps(progress=progress)
             out[spec.name] = check_timing(times, None if timestamps is not None else self.fps, tolerance)
         return out
 

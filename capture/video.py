@@ -230,39 +230,49 @@ class VideoSource:
         for index in range(start, stop, step):
             yield index, self.read(index)
 
-    def verify(self) -> list[int]:
+    def _decode_times(self, progress: bool, what: str) -> list[np.ndarray]:
+        """Grab every frame of every chapter: per chapter the ``(n,)`` container times (s).
+
+        Raises ``VideoError`` naming the chapter that ends before its promised frame count."""
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(self), desc=f"{what} {self.name}", unit="frame")
+        out = []
+        try:
+            for info in self.infos:
+                capture = _open(info.path)
+                local = []
+                while capture.grab():
+                    local.append(capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
+                    if bar is not None:
+                        bar.update()
+                capture.release()
+                if len(local) < info.frames:
+                    raise VideoError(f"video {info.path} is truncated: {len(local)} frames decode, "
+                                     f"the container promises {info.frames}")
+                out.append(np.asarray(local, dtype=np.float64))
+        finally:
+            if bar is not None:
+                bar.close()
+        return out
+
+    def verify(self, progress: bool = False) -> list[int]:
         """Decode (grab) every frame; return the frame count actually found in each chapter.
 
         Raises ``VideoError`` naming the chapter that ends early."""
-        counts = []
-        for info in self.infos:
-            capture = _open(info.path)
-            n = 0
-            while capture.grab():
-                n += 1
-            capture.release()
-            if n < info.frames:
-                raise VideoError(f"video {info.path} is truncated: {n} frames decode, the container promises {info.frames}")
-            counts.append(n)
-        return counts
+        return [len(times) for times in self._decode_times(progress, "checking")]
 
-    def timestamps(self) -> np.ndarray:
+    def timestamps(self, progress: bool = False) -> np.ndarray:
         """``(N,)`` presentation times in seconds from the start of the first chapter (container
-        timestamps; chapters are placed end to end)."""
-        times = []
-        offset = 0.0
-        for info in self.infos:
-            capture = _open(info.path)
-            local = []
-            while capture.grab():
-                local.append(capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
-            capture.release()
-            if len(local) < info.frames:
-                raise VideoError(f"video {info.path} is truncated: {len(local)} frames decode, "
-                                 f"the container promises {info.frames}")
-            local = np.asarray(local)
-            times.append(offset + local - (local[0] if local.size else 0.0))
-            offset = times[-1][-1] + 1.0 / info.fps if local.size else offset
+        timestamps; chapters are placed end to end, one frame interval apart)."""
+        times, offset = [], 0.0
+        for info, local in zip(self.infos, self._decode_times(progress, "timestamps")):
+            if not local.size:
+                continue
+            times.append(offset + local - local[0])
+            offset = times[-1][-1] + 1.0 / info.fps
         return np.concatenate(times) if times else np.zeros(0)
 
     def close(self) -> None:

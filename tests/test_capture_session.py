@@ -99,6 +99,10 @@ def test_gopro_chapters_are_found_in_order_and_joined(tmp_path):
         assert grey_levels([source[11], source[2], source[7], source[5]]) == [11, 2, 7, 5]
         with pytest.raises(IndexError, match="outside 0..11"):
             source[12]
+        # chapters are played end to end: one clock over the whole recording
+        times = source.timestamps(progress=True)
+        np.testing.assert_allclose(times, np.arange(12) / 120.0, atol=1.5e-3)  # containers keep ms
+        assert check_timing(times, fps=120.0).ok and source.verify() == [5, 4, 3]
 
 
 def write_session(root, counts=(40, 40, 40), offsets=(0, 3, -2), fps=(120.0, 120.0, 120.0), fmt="toml"):

@@ -169,7 +169,8 @@ def cmd_detect(args) -> int:
             frame_counts = None
             if session.sync_log_path is not None:
                 frame_counts = {n: c.as_dict() for n, c in session.check_frame_counts().items()}
-            timing = {n: t.as_dict() for n, t in session.timing().items() if n in names} if args.timing else None
+            timing = {n: t.as_dict() for n, t in session.timing(progress=args.progress).items()
+                      if n in names} if args.timing else None
         finally:
             session.close()
     except (CaptureError, KeyError) as error:
