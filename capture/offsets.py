@@ -162,11 +162,17 @@ def offsets_from_audio(session, reference: str | None = None, max_lag: float = 1
                        phat: bool = True) -> dict[str, float]:
     """``{camera: offset in frames}`` from the audio of each camera's first file (or from
     ``audio = {camera: path}``, e.g. WAV files extracted beforehand)."""
+    if audio:
+        missing = [name for name in session.names if name not in audio]
+        if missing:
+            raise ValueError(f"no audio file for camera(s) {', '.join(missing)}")
+    reference = reference or session.names[0]
+    if reference not in session.names:
+        raise ValueError(f"reference camera {reference!r} is not in the session ({', '.join(session.names)})")
     tracks = {}
     for spec in session.cameras:
         source = Path(audio[spec.name]) if audio else spec.files[0]
         tracks[spec.name] = read_audio(source)
-    reference = reference or session.names[0]
     ref, rate = tracks[reference]
     fps = session.fps or next(iter(session.sources.values())).fps
     out = {}

@@ -104,6 +104,8 @@ def test_audio_cross_correlation_recovers_known_delays(tmp_path):
     offsets = offsets_from_audio(session, audio=audio, max_lag=0.1)
     for name, delay in delays.items():
         assert offsets[name] == pytest.approx(delay / rate * FPS, abs=0.01)
+    with pytest.raises(ValueError, match="no audio file for camera.*cam2"):
+        offsets_from_audio(session, audio={"cam0": audio["cam0"], "cam1": audio["cam1"]})
     # without PHAT weighting too, straight on arrays
     assert audio_delay(sound, np.roll(sound, 600), rate) == pytest.approx(600 / rate, abs=1 / rate)
     session.close()
