@@ -147,6 +147,22 @@ def test_synchronized_frame_sets_apply_the_integer_offsets(tmp_path, fmt):
     session.close()
 
 
+def test_frame_sets_hold_no_frames_behind_the_caller(tmp_path):
+    import gc
+    import weakref
+
+    session = Session.load(write_session(tmp_path))
+    frame_sets = session.frame_sets()
+    _, images = next(frame_sets)
+    refs = [weakref.ref(image) for image in images.values()]
+    del images
+    for _ in range(5):
+        next(frame_sets)
+    gc.collect()
+    assert all(ref() is None for ref in refs)  # nothing cached: memory stays bounded
+    session.close()
+
+
 def test_manifest_saves_and_loads_back(tmp_path):
     session = Session.load(write_session(tmp_path))
     session.save(tmp_path / "copy.json")

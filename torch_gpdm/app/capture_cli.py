@@ -76,7 +76,8 @@ def cmd_sync(args) -> int:
                 commands = dongle.log
                 log_path = None
                 if args.session is not None:
-                    log_path = commands.save(Path(args.session) / SYNC_LOG_NAME)
+                    folder = args.session.parent if args.session.is_file() else args.session  # a manifest
+                    log_path = commands.save(folder / SYNC_LOG_NAME)
                 elif args.log is not None:
                     log_path = commands.save(args.log)
             if device is None and args.dry_run:
