@@ -89,22 +89,78 @@ class _Solver:
         self.pixels = pixels
         self.normalized = [cam.normalize(p) if len(p) else p.reshape(0, 2) for cam, p in zip(rig, pixels)]
         self.extrinsics = np.stack([cam.extrinsic for cam in rig])
+        self.matrices = np.stack([cam.matrix for cam in rig])
+        self.distortions = np.stack([cam.distortions for cam in rig])
 
-    def solve(self, views: dict[int, int]) -> tuple[np.ndarray, dict[int, float]]:
+    def project_all(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """``(C, N, 2)`` pixels of points ``(N, 3)`` (or ``(C, 2)`` of one ``(3,)``) in every camera
+        (the OpenCV model, vectorised over cameras and points) and ``(C, N)`` depths."""
+        X = np.asarray(X, dtype=np.float64)
+        single = X.ndim == 1
+        X = X.reshape(-1, 3)
+        cam = np.einsum("cij,nj->cni", self.extrinsics[:, :, :3], X) + self.extrinsics[:, None, :, 3]
+        z = cam[..., 2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            x, y = cam[..., 0] / z, cam[..., 1] / z
+        k1, k2, p1, p2, k3 = (d[:, None] for d in self.distortions.T)
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        K = self.matrices[:, None]
+        u = K[..., 0, 0] * xd + K[..., 0, 1] * yd + K[..., 0, 2]
+        v = K[..., 1, 1] * yd + K[..., 1, 2]
+        out = np.stack([u, v], axis=-1)
+        return (out[:, 0], z[:, 0]) if single else (out, z)
+
+    def seeds(self, a: int, b: int, ii, jj, reprojection_px: float, min_views: int):
+        """Candidates grown from detection pairs ``(ii[n] in camera a, jj[n] in camera b)`` at once:
+        triangulate, pick up each other camera's nearest detection within ``reprojection_px``, then
+        drop the worst view while one exceeds it. Returns ``(C, N)`` chosen detections (-1: none),
+        ``(C, N)`` errors, ``(N, 3)`` points and ``(N,)`` validity."""
+        C, N = len(self.rig), len(ii)
+        choice = np.full((C, N), -1, dtype=np.int64)
+        choice[a], choice[b] = ii, jj
+        X = triangulate_normalized(np.stack([self.normalized[a][ii], self.normalized[b][jj]]), self.extrinsics[[a, b]])
+        projected, depth = self.project_all(X)
+        ok = np.isfinite(X).all(axis=1) & (depth[a] > 0) & (depth[b] > 0)
+        for c in range(C):
+            if c in (a, b) or not len(self.pixels[c]):
+                continue
+            d = np.linalg.norm(projected[c][:, None] - self.pixels[c][None], axis=-1)  # (N, n_c)
+            k = np.argmin(d, axis=1)
+            near = (d[np.arange(N), k] < reprojection_px) & (depth[c] > 0)
+            choice[c, near] = k[near]
+        for _ in range(C):
+            used = choice >= 0
+            norm = np.full((C, N, 2), np.nan)
+            pix = np.full((C, N, 2), np.nan)
+            for c in range(C):
+                if used[c].any():
+                    norm[c, used[c]] = self.normalized[c][choice[c, used[c]]]
+                    pix[c, used[c]] = self.pixels[c][choice[c, used[c]]]
+            X = triangulate_normalized(norm, self.extrinsics)
+            projected, depth = self.project_all(X)
+            errors = np.where(used, np.linalg.norm(projected - pix, axis=-1), np.nan)
+            worst = np.where(used, errors, -np.inf)
+            drop = (worst.max(axis=0) > reprojection_px) & (used.sum(axis=0) > min_views)
+            if not drop.any():
+                break
+            choice[worst.argmax(axis=0)[drop], np.flatnonzero(drop)] = -1
+        used = choice >= 0
+        ok &= np.isfinite(X).all(axis=1) & (np.where(used, errors, -np.inf).max(axis=0) <= reprojection_px)
+        ok &= np.where(used, depth > 0, True).all(axis=0)
+        return choice, errors, X, ok
+
+    def solve(self, views: dict[int, int]) -> tuple[np.ndarray, dict[int, float], np.ndarray, np.ndarray]:
+        """The point seen in ``views`` ``{camera: detection}``, its errors per view, and its
+        projection ``(C, 2)`` and depth ``(C,)`` in every camera."""
         cams = sorted(views)
         norm = np.stack([self.normalized[c][views[c]] for c in cams])[:, None, :]
         X = triangulate_normalized(norm, self.extrinsics[cams])[0]
-        errors = {c: self.error(c, X, views[c]) for c in cams}
-        return X, errors
-
-    def project(self, c: int, X) -> np.ndarray:
-        return self.rig[c].project(X)
-
-    def error(self, c: int, X, index: int) -> float:
-        return float(np.linalg.norm(self.project(c, X) - self.pixels[c][index]))
-
-    def in_front(self, X, cams) -> bool:
-        return bool(np.all([(self.rig[c].rotation @ X + self.rig[c].translation)[2] > 0 for c in cams]))
+        projected, depth = self.project_all(X)
+        errors = {c: float(np.linalg.norm(projected[c] - self.pixels[c][views[c]])) for c in cams}
+        return X, errors, projected, depth
 
 
 def _as_pixels(detections, n_cameras: int) -> list[np.ndarray]:
@@ -131,7 +187,7 @@ def _greedy(ranked, solver: _Solver, min_views: int, reprojection_px: float):
         if len(free) < min_views:
             continue
         if len(free) < len(views):
-            X, errors = solver.solve(free)
+            X, errors, _, _ = solver.solve(free)
             if max(errors.values()) > reprojection_px:
                 continue
         accepted.append((free, X, errors, views))
@@ -166,30 +222,24 @@ def match_frame(rig: CameraRig, detections, *, epipolar_px: float = 3.0, reproje
     pixels = _as_pixels(detections, C)
     solver = _Solver(rig, pixels)
     candidates: dict[frozenset, tuple[dict, np.ndarray, dict]] = {}
+    covered: set[tuple[tuple[int, int], tuple[int, int]]] = set()  # seed pairs a candidate already holds
     for a in range(C):
         for b in range(a + 1, C):
             if not len(pixels[a]) or not len(pixels[b]):
                 continue
             close = np.argwhere(epipolar_distances(rig, a, b, solver.normalized[a], solver.normalized[b]) < epipolar_px)
-            for i, j in close:
-                views = {a: int(i), b: int(j)}
-                X, _ = solver.solve(views)
-                if not np.isfinite(X).all() or not solver.in_front(X, (a, b)):
-                    continue
-                for c in range(C):
-                    if c in views or not len(pixels[c]):
-                        continue
-                    d = np.linalg.norm(pixels[c] - solver.project(c, X), axis=1)
-                    k = int(np.nanargmin(d)) if np.isfinite(d).any() else -1
-                    if k >= 0 and d[k] < reprojection_px:
-                        views[c] = k
-                X, errors = solver.solve(views)
-                while len(views) > min_views and max(errors.values()) > reprojection_px:
-                    del views[max(errors, key=errors.get)]
-                    X, errors = solver.solve(views)
-                if max(errors.values()) > reprojection_px or not solver.in_front(X, views):
-                    continue
-                candidates.setdefault(frozenset(views.items()), (views, X, errors))
+            close = [(int(i), int(j)) for i, j in close if ((a, int(i)), (b, int(j))) not in covered]
+            if not close:
+                continue
+            ii, jj = (np.array(v, dtype=np.int64) for v in zip(*close))
+            choice, errors, X, ok = solver.seeds(a, b, ii, jj, reprojection_px, min_views)
+            for n in np.flatnonzero(ok):
+                views = {c: int(choice[c, n]) for c in np.flatnonzero(choice[:, n] >= 0)}
+                key = frozenset(views.items())
+                if key not in candidates:
+                    candidates[key] = (views, X[n], {c: float(errors[c, n]) for c in views})
+                    items = sorted(views.items())
+                    covered.update((p, q) for m, p in enumerate(items) for q in items[m + 1:])
     ranked = sorted(candidates.values(), key=lambda v: (-len(v[0]), float(np.mean(list(v[2].values())))))
     accepted, taken = _greedy(ranked, solver, min_views, reprojection_px)
     explainable = set().union(*(v[0].items() for v in ranked)) if ranked else set()
