@@ -111,3 +111,30 @@ def test_capture_help_lists_every_subcommand(capsys):
         main(["capture", "--help"])
     text = capsys.readouterr().out
     assert "sync" in text and "detect" in text
+
+
+def test_offsets_from_a_flash_are_written_into_the_manifest(tmp_path, capsys):
+    from capture.session import Session
+
+    rng = np.random.default_rng(2)
+    lags = {"a": 0.0, "b": 3.25, "c": -1.5}  # known: where each camera sees the flash
+    lines = ['name = "flash"', "fps = 120.0"]
+    for name, lag in lags.items():
+        frames = []
+        for k in range(30):
+            lit = max(0.0, min(k + 1, 11 + lag) - max(k, 10 + lag))  # a one-frame flash at frame 10 + lag
+            frames.append(np.clip(np.rint(30 + 150 * lit + rng.normal(0, 2, (48, 64))), 0, 255).astype(np.uint8))
+        write_video(tmp_path / f"{name}.mkv", frames, 120.0)
+        lines += ["", "[[cameras]]", f'name = "{name}"', f'files = ["{name}.mkv"]']
+    (tmp_path / "session.toml").write_text("\n".join(lines) + "\n")
+    assert main(["capture", "offsets", str(tmp_path), "--write", "--report", str(tmp_path / "off.json")]) == 0
+    assert "wrote" in capsys.readouterr().out
+    session = Session.load(tmp_path)
+    placed = {c.name: c.offset + c.subframe for c in session.cameras}
+    for name, lag in lags.items():
+        assert placed[name] == pytest.approx(lag, abs=0.02)
+    assert [c.offset for c in session.cameras] == [0, 3, -2]  # -1.5 = -2 frames + 0.5
+    report = json.loads((tmp_path / "off.json").read_text())
+    assert report["offsets"]["b"]["offset"] == 3
+    assert main(["capture", "offsets", str(tmp_path), "--method", "audio", "--audio", "a"]) == 2
+    assert "CAMERA=FILE" in capsys.readouterr().err

@@ -4,6 +4,8 @@
   them on, record for ``--seconds``, stop; every command is logged with a host timestamp into the
   session (``--session DIR`` writes ``DIR/sync_log.json``). ``--dry-run`` runs the same sequence
   against a simulated dongle behind a pseudo-terminal instead of ``PORT``.
+* ``capture offsets SESSION``: the cameras' offsets from a flash (or from audio tracks), written
+  into the manifest with ``--write`` as integer ``offset`` + ``subframe``.
 * ``capture detect SESSION``: threshold + LoG marker detection in every frame set, written as a
   detection table (CSV) with a JSON report.
 
@@ -198,6 +200,53 @@ def cmd_detect(args) -> int:
     return 0
 
 
+def _audio_files(items):
+    out = {}
+    for item in items or []:
+        camera, sep, path = item.partition("=")
+        if not sep or not camera or not path:
+            raise argparse.ArgumentTypeError(f"--audio takes CAMERA=FILE.wav, got {item!r}")
+        out[camera] = Path(path)
+    return out
+
+
+def cmd_offsets(args) -> int:
+    from capture.errors import CaptureError
+    from capture.io import write_json
+    from capture.offsets import offsets_from_audio, offsets_from_flash
+    from capture.session import Session, split_offset
+
+    try:
+        audio = _audio_files(args.audio)
+        session = Session.load(args.session)
+        try:
+            if args.method == "audio":
+                offsets = offsets_from_audio(session, reference=args.reference, audio=audio or None,
+                                             max_lag=args.max_lag)
+            else:
+                start, stop = args.flash if args.flash is not None else (None, None)
+                offsets = offsets_from_flash(session, start=start or 0, stop=stop, reference=args.reference,
+                                             progress=args.progress)
+        finally:
+            session.close()
+    except (CaptureError, argparse.ArgumentTypeError) as error:
+        return _error(args, error)
+    split = {name: split_offset(value) for name, value in offsets.items()}
+    manifest = None
+    if args.write:
+        for spec in session.cameras:
+            spec.offset, spec.subframe = split[spec.name]
+        manifest = session.save()
+    report = {"session": str(args.session), "method": args.method, "reference": args.reference or session.names[0],
+              "offsets": {n: {"frames": v, "offset": split[n][0], "subframe": split[n][1]} for n, v in offsets.items()},
+              "manifest": None if manifest is None else str(manifest)}
+    if args.report is not None:
+        write_json(args.report, report)
+    print(f"offsets ({args.method}): " + ", ".join(f"{n} {v:+.3f}" for n, v in offsets.items()) + " frames"
+          + (f"; wrote {manifest}" if manifest else " (--write puts them into the manifest)"))
+    return 0
+
+
 def register(commands) -> None:
     """Add the ``capture`` command and its subcommands to the top-level sub-parsers."""
     capture = commands.add_parser("capture", help="synchronized multi-camera capture: sync, detect, "
@@ -219,6 +268,19 @@ def register(commands) -> None:
     sync.add_argument("--log", type=Path, help="command log JSON to write (without --session)")
     sync.add_argument("--report", type=Path, help="JSON report to write")
     sync.set_defaults(run=cmd_sync)
+
+    offsets = sub.add_parser("offsets", help="camera offsets from a flash seen by all cameras, or from audio")
+    offsets.add_argument("session", type=Path, help="session folder or manifest")
+    offsets.add_argument("--method", choices=("flash", "audio"), default="flash", help="default flash")
+    offsets.add_argument("--flash", type=_frames, help="camera frames START:STOP to look for the flash in")
+    offsets.add_argument("--audio", nargs="+", metavar="CAMERA=FILE",
+                         help="audio per camera (WAV); default the videos' own tracks (needs ffmpeg)")
+    offsets.add_argument("--max-lag", type=float, default=10.0, help="largest audio delay searched, s")
+    offsets.add_argument("--reference", help="camera whose offset is 0 (default: the first)")
+    offsets.add_argument("--write", action="store_true", help="write offset and subframe into the manifest")
+    offsets.add_argument("--report", type=Path, help="JSON report to write")
+    offsets.add_argument("--progress", action="store_true", help="show a progress bar")
+    offsets.set_defaults(run=cmd_offsets)
 
     detect = sub.add_parser("detect", help="white-marker detection (threshold + LoG) in every frame set")
     detect.add_argument("session", type=Path, help="session folder or manifest")
