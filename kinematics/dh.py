@@ -437,10 +437,23 @@ class KinematicTree(nn.Module):
         return [p.to(**kw) for p in (self.theta, self.d, self.a, self.alpha)]
 
     def _origin(self, like: torch.Tensor, frames: list[int]) -> torch.Tensor:
+        """Link origin transforms ``(len(frames), 4, 4)``; cached while the origins are constant
+        (no gradient wanted and the tensors unchanged), since fitting calls this thousands of times."""
+        differentiable = torch.is_grad_enabled() and (self.origin_xyz.requires_grad or self.origin_rpy.requires_grad)
+        key = (like.dtype, like.device, tuple(frames), self.origin_xyz._version, self.origin_rpy._version,
+               id(self.origin_xyz), id(self.origin_rpy))
+        cache = self.__dict__.setdefault("_origin_cache", {})
+        if not differentiable and key in cache:
+            return cache[key]
         kw = {"dtype": like.dtype, "device": like.device}
         idx = torch.tensor(frames, dtype=torch.long, device=like.device)
         xyz, rpy = self.origin_xyz.to(**kw)[idx], self.origin_rpy.to(**kw)[idx]
-        return make_transform(rpy_to_matrix(rpy), xyz)
+        transform = make_transform(rpy_to_matrix(rpy), xyz)
+        if not differentiable:
+            if len(cache) > 16:
+                cache.clear()
+            cache[key] = transform
+        return transform
 
     def _local(self, qt: torch.Tensor) -> torch.Tensor:
         """Local row transforms ``(F, N, 4, 4)`` from joint values ``qt (J, N)``."""

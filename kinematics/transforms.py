@@ -124,7 +124,8 @@ def make_transform(rotation: torch.Tensor | None = None, trans: torch.Tensor | N
         rotation = torch.eye(3, dtype=like.dtype, device=like.device).expand(*trans.shape[:-1], 3, 3)
     if trans is None:
         trans = torch.zeros(rotation.shape[:-2] + (3,), dtype=like.dtype, device=like.device)
-    batch = torch.broadcast_shapes(rotation.shape[:-2], trans.shape[:-1])
+    # (torch.broadcast_shapes would import sympy on first use: a second of start-up)
+    batch = (torch.empty(rotation.shape[:-2], device="meta") + torch.empty(trans.shape[:-1], device="meta")).shape
     top = torch.cat([rotation.expand(*batch, 3, 3), trans.expand(*batch, 3).unsqueeze(-1)], dim=-1)
     bottom = torch.zeros(*batch, 1, 4, dtype=like.dtype, device=like.device)
     bottom[..., 0, 3] = 1.0

@@ -1,0 +1,440 @@
+"""Joint angles from 3-D markers: batched, projected Levenberg-Marquardt on the point Jacobian.
+
+Each frame is its own least-squares problem ``min_q sum_m |x_m(q) - y_m|^2`` over the markers seen
+in that frame (NaN markers get zero weight). The solver is Levenberg-Marquardt with the analytic
+point Jacobian of :class:`~kinematics.dh.KinematicTree`, batched over frames (one Cholesky solve
+of a ``(J, J)`` system per frame and iteration, no Python loop over frames), projected onto the
+joint limits after every step, and with a small absolute damping so that joints no marker sees
+stay where they started instead of drifting.
+
+The trial is swept in blocks of consecutive frames: every frame of a block starts from the last
+solution of the block before it (warm start; ``block=1`` starts each frame from the previous
+one). The first frame, and the first frame after a long gap, start from the best of several
+batched random restarts. Frames with fewer than ``min_markers`` markers are reported and
+skipped (their joint angles are NaN), never fitted to garbage. An optional final pass refines
+all frames together with a temporal smoothness term ``w |q_t - (q_{t-1} + q_{t+1}) / 2|^2``
+(neighbours held at their current values, Jacobi style).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from torch_gpdm.files import write_csv
+
+from .dh import KinematicTree, _listing
+
+__all__ = ["JointFit", "fit_joint_angles", "solve_frames"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class JointFit:
+    """A fitted joint-angle trajectory and how well it explains the markers.
+
+    Attributes:
+        joint_names: ``J`` joint names (the columns of ``angles``).
+        angles: ``(T, J)`` joint values (radians / length unit), NaN rows for skipped frames.
+        marker_names, point_names: the ``M`` markers used and the skeleton points they drive.
+        residuals: ``(T, M)`` distance from each marker to its point (data units), NaN where
+            the marker is missing or the frame was skipped.
+        frame_index: ``(T,)`` frame numbers in the source recording.
+        skipped: positions (0-based rows) of the frames skipped for too few markers.
+        unobserved_joints: joints that move no marker that was used (their values are only
+            the damped starting values).
+        seconds: wall-clock time of the fit.
+        length_unit: the data's unit (for the report).
+    """
+
+    joint_names: list[str]
+    angles: torch.Tensor
+    marker_names: list[str]
+    point_names: list[str]
+    residuals: torch.Tensor
+    frame_index: np.ndarray
+    skipped: list[int] = field(default_factory=list)
+    unobserved_joints: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    length_unit: str | None = None
+
+    @property
+    def fitted(self) -> torch.Tensor:
+        """``(T,)`` bool: frames that were fitted."""
+        return torch.isfinite(self.angles).all(dim=-1)
+
+    def summary(self) -> dict:
+        """The report: frames, markers used, median / 95th percentile residuals overall and per
+        marker (data units), skipped frames and seconds."""
+        res = self.residuals.detach().cpu().numpy()
+        seen = res[np.isfinite(res)]
+        per_marker = {}
+        for m, name in enumerate(self.marker_names):
+            col = res[:, m][np.isfinite(res[:, m])]
+            per_marker[name] = {"frames": int(col.size),
+                                "median": float(np.median(col)) if col.size else None,
+                                "p95": float(np.percentile(col, 95)) if col.size else None}
+        return {
+            "frames": int(self.angles.shape[0]),
+            "frames_fitted": int(self.fitted.sum()),
+            "frames_skipped": [int(self.frame_index[i]) for i in self.skipped],
+            "markers_used": list(self.marker_names),
+            "points": list(self.point_names),
+            "observations": int(seen.size),
+            "median_residual": float(np.median(seen)) if seen.size else None,
+            "p95_residual": float(np.percentile(seen, 95)) if seen.size else None,
+            "max_residual": float(seen.max()) if seen.size else None,
+            "units": self.length_unit,
+            "per_marker": per_marker,
+            "unobserved_joints": list(self.unobserved_joints),
+            "seconds": float(self.seconds),
+        }
+
+    def write_csv(self, path, *, degrees: bool = False, revolute: Sequence[bool] | None = None):
+        """Write ``frame, <joint>...`` rows atomically (empty cells for skipped frames).
+
+        ``degrees`` converts the columns flagged in ``revolute`` (default: all) to degrees."""
+        angles = self.angles.detach().cpu().numpy().astype(np.float64)
+        if degrees:
+            flags = np.ones(len(self.joint_names), bool) if revolute is None else np.asarray(revolute, bool)
+            angles = np.where(flags, np.degrees(angles), angles)
+        rows = ([int(f)] + ["" if not math.isfinite(v) else repr(float(v)) for v in row]
+                for f, row in zip(self.frame_index, angles))
+        return write_csv(path, ["frame"] + list(self.joint_names), rows)
+
+    def sequences(self, min_length: int = 2) -> list[torch.Tensor]:
+        """The fitted frames as NaN-free runs ``(T_i, J)``: ready for ``torch_gpdm.GPDM``."""
+        ok = self.fitted.cpu().numpy()
+        runs, start = [], None
+        for t, good in enumerate(np.append(ok, False)):
+            if good and start is None:
+                start = t
+            elif not good and start is not None:
+                if t - start >= min_length:
+                    runs.append(self.angles[start:t].detach())
+                start = None
+        return runs
+
+
+def _cost(tree, q, targets, weight, pidx, prior, prior_weight):
+    """Per-frame cost ``(N,)``: weighted squared marker error plus the prior term."""
+    x = tree.point_positions(q, pidx)
+    cost = ((x - targets) ** 2 * weight).sum(dim=(-1, -2))
+    if prior is not None:
+        cost = cost + prior_weight * ((q - prior) ** 2).sum(-1)
+    return cost
+
+
+def solve_frames(tree: KinematicTree, q0: torch.Tensor, targets: torch.Tensor, visible: torch.Tensor,
+                 pidx: torch.Tensor, *, iterations: int = 30, tolerance: float = 1e-10,
+                 prior: torch.Tensor | None = None, prior_weight: float = 0.0, damping: float = 1e-6):
+    """Levenberg-Marquardt for ``N`` independent frames at once.
+
+    Args:
+        tree: the skeleton.
+        q0: ``(N, J)`` starting joint values.
+        targets: ``(N, P, 3)`` marker positions (values where ``visible`` is False are ignored).
+        visible: ``(N, P)`` bool.
+        pidx: ``(P,)`` indices of the tree points the markers drive.
+        iterations: at most this many iterations.
+        tolerance: stop when no frame improves its cost by more than this fraction.
+        prior, prior_weight: optional ``(N, J)`` values that ``q`` is pulled to with weight
+            ``prior_weight`` (the smoothness pass).
+        damping: absolute damping relative to the mean curvature (keeps unobserved joints put).
+    Returns:
+        ``q (N, J)`` and the final cost ``(N,)``.
+    """
+    weight = visible.to(q0.dtype).unsqueeze(-1)
+    targets = torch.where(visible.unsqueeze(-1), targets, torch.zeros_like(targets))
+    q = tree.clamp(q0)
+    cost = _cost(tree, q, targets, weight, pidx, prior, prior_weight)
+    lam = torch.full_like(cost, 1e-3)
+    eye = torch.eye(tree.n_joints, dtype=q.dtype, device=q.device)
+    lower, upper = tree.lower.to(q), tree.upper.to(q)
+    for _ in range(iterations):
+        x, jac = tree.point_jacobian(q, pidx)  # (N, P, 3), (N, P, 3, J)
+        residual = (x - targets) * weight
+        jw = (jac * weight.unsqueeze(-1)).flatten(1, 2)  # (N, 3P, J)
+        hessian = jw.transpose(1, 2) @ jw
+        gradient = (jw.transpose(1, 2) @ residual.flatten(1, 2).unsqueeze(-1)).squeeze(-1)
+        if prior is not None:
+            hessian = hessian + prior_weight * eye
+            gradient = gradient + prior_weight * (q - prior)
+        # active set: a joint on a limit whose descent direction leaves the box is held there
+        held = ((q <= lower) & (gradient > 0)) | ((q >= upper) & (gradient < 0))
+        if bool(held.any()):
+            keep = (~held).to(q.dtype)
+            hessian = hessian * keep.unsqueeze(-1) * keep.unsqueeze(-2) + torch.diag_embed(held.to(q.dtype))
+            gradient = gradient * keep
+        diag = hessian.diagonal(dim1=-2, dim2=-1)
+        floor = damping * diag.mean(-1, keepdim=True).clamp_min(1e-12)
+        system = hessian + torch.diag_embed(lam.unsqueeze(-1) * diag + floor)
+        factor, info = torch.linalg.cholesky_ex(system)
+        step = -torch.cholesky_solve(gradient.unsqueeze(-1), factor).squeeze(-1)
+        step = torch.where((info == 0).unsqueeze(-1), step, torch.zeros_like(step))
+        trial = tree.clamp(q + step)
+        trial_cost = _cost(tree, trial, targets, weight, pidx, prior, prior_weight)
+        better = trial_cost < cost
+        gain = torch.where(better, (cost - trial_cost) / cost.clamp_min(1e-300), torch.zeros_like(cost))
+        q = torch.where(better.unsqueeze(-1), trial, q)
+        cost = torch.where(better, trial_cost, cost)
+        lam = torch.where(better, lam * 0.3, lam * 10.0).clamp(1e-9, 1e9)
+        # a frame is done when its accepted step gains little, or steps keep failing under heavy damping
+        done = (better & (gain < tolerance)) | (~better & (lam > 1e4))
+        if bool(done.all()):
+            break
+    return q, cost
+
+
+def _random_starts(tree: KinematicTree, count: int, generator: torch.Generator, like: torch.Tensor) -> torch.Tensor:
+    """``(count, J)`` uniform in the joint limits (``[-pi, pi]`` where unlimited, 0 for an
+    unlimited prismatic joint: the solver finds translations in one step)."""
+    lower, upper = tree.lower.to(like), tree.upper.to(like)
+    prismatic = torch.tensor([tree.is_prismatic[tree.frame_index(j)] for j in tree.joint_names],
+                             device=like.device)
+    lo = torch.where(torch.isfinite(lower), lower, torch.full_like(lower, -math.pi))
+    hi = torch.where(torch.isfinite(upper), upper, torch.full_like(upper, math.pi))
+    u = torch.rand(count, tree.n_joints, generator=generator, dtype=like.dtype).to(like.device)
+    starts = lo + (hi - lo) * u
+    free = prismatic & ~(torch.isfinite(lower) & torch.isfinite(upper))
+    return torch.where(free, torch.zeros_like(starts), starts)
+
+
+def _observed_joints(tree: KinematicTree, pidx: torch.Tensor) -> torch.Tensor:
+    """``(J,)`` bool: joints that move at least one of the points ``pidx``."""
+    frames = tree.frame_joint >= 0
+    joint_frame = torch.nonzero(frames).flatten()[torch.argsort(tree.frame_joint[frames])]
+    return tree.frame_ancestor[tree.point_frame[pidx]][:, joint_frame].any(dim=0)
+
+
+def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequence[str], *,
+                     marker_names: Sequence[str] | None = None, frame_index=None, min_markers: int | None = None,
+                     block: int = 8, iterations: int = 12, restarts: int = 32, restart_gap: int = 10,
+                     restart_factor: float = 2.5, smoothness: float = 0.0, polish_iterations: int = 10,
+                     initial: torch.Tensor | None = None, start: torch.Tensor | None = None,
+                     seed: int = 0, progress: bool = False) -> JointFit:
+    """Fit joint values to a marker trajectory (see the module docstring).
+
+    Args:
+        tree: the skeleton (its dtype and device are used).
+        markers: ``(T, M, 3)`` marker positions, NaN where missing.
+        points: ``M`` tree point names, one per marker.
+        marker_names: names for the report (default the point names).
+        frame_index: ``(T,)`` source frame numbers (default ``0..T-1``).
+        min_markers: frames with fewer visible markers are skipped (default 3; joints that no
+            visible marker moves keep their warm-started values).
+        block: frames fitted together, warm started from the block before.
+        iterations: LM iterations per block.
+        restarts: random starts for the first frame, after a gap of ``restart_gap`` frames, and
+            for a block whose worst RMS residual exceeds ``restart_factor`` times the median
+            of the frames before it.
+        smoothness: weight of the temporal smoothness pass (0: no such pass).
+        polish_iterations: iterations of that pass.
+        initial: ``(J,)`` starting values for the first frame (added to the random starts).
+        start: ``(T, J)`` starting values for every frame (e.g. a fit with other constants):
+            all frames are then solved at once, without the sweep; NaN rows start from their
+            nearest fitted neighbour.
+        seed: seed of the random starts.
+        progress: show a progress bar.
+    Raises:
+        ValueError on a wrong shape, unknown points, or when no frame has enough markers.
+    """
+    started = time.perf_counter()
+    dtype, device = tree.theta.dtype, tree.theta.device
+    markers = torch.as_tensor(markers, dtype=dtype, device=device)
+    if markers.ndim != 3 or markers.shape[-1] != 3:
+        raise ValueError(f"markers must be (T, M, 3), got shape {tuple(markers.shape)}")
+    T, M = markers.shape[:2]
+    points = list(points)
+    if len(points) != M:
+        raise ValueError(f"{M} markers but {len(points)} point names")
+    unknown = [p for p in points if p not in tree.point_names]
+    if unknown:
+        raise ValueError(f"{tree.name}: unknown point(s) {_listing(unknown)} (points: {_listing(tree.point_names)})")
+    if torch.isinf(markers).any():
+        raise ValueError("markers hold inf; mark missing values with NaN")
+    if block < 1 or iterations < 1:
+        raise ValueError(f"block and iterations must be >= 1, got {block} and {iterations}")
+    marker_names = list(marker_names) if marker_names is not None else list(points)
+    frame_index = np.arange(T) if frame_index is None else np.asarray(frame_index)
+    pidx = torch.tensor([tree.point_index(p) for p in points], dtype=torch.long, device=device)
+    observed = _observed_joints(tree, pidx)
+    if min_markers is None:
+        min_markers = min(3, M)
+    visible = torch.isfinite(markers).all(dim=-1)
+    enough = visible.sum(dim=1) >= min_markers
+    skipped = torch.nonzero(~enough).flatten().tolist()
+    if not bool(enough.any()):
+        raise ValueError(f"no frame has at least {min_markers} visible markers (of {M}); nothing to fit")
+    if skipped:
+        log.warning("%d of %d frames have fewer than %d visible markers and are skipped", len(skipped), T, min_markers)
+
+    generator = torch.Generator().manual_seed(seed)
+    angles = torch.full((T, tree.n_joints), float("nan"), dtype=dtype, device=device)
+    fitted = torch.nonzero(enough).flatten().tolist()
+
+    def restart(t: int, guess: torch.Tensor | None) -> torch.Tensor:
+        starts = [_random_starts(tree, restarts, generator, markers), tree.zero(1, dtype=dtype)]
+        if guess is not None:
+            starts.append(guess.reshape(1, -1))
+        starts = torch.cat(starts)
+        n = starts.shape[0]
+        q, cost = solve_frames(tree, starts, markers[t].expand(n, M, 3), visible[t].expand(n, M), pidx,
+                               iterations=4 * iterations)
+        return q[torch.argmin(cost)]
+
+    if start is None:
+        last, last_t = (None if initial is None else torch.as_tensor(initial, dtype=dtype, device=device)), None
+        blocks = []
+        current = []
+        for t in fitted:  # consecutive fitted frames, at most `block` to a block
+            if current and (t != current[-1] + 1 or len(current) == block):
+                blocks.append(current)
+                current = []
+            current.append(t)
+        blocks.append(current)
+        bar = tqdm(total=len(fitted), desc=f"fit {tree.name}", unit="frame", disable=not progress)
+        recent: list[float] = []  # per-frame RMS residuals of the last fitted frames
+        floor = _residual_floor(markers, visible)
+        restarted = 0
+        for rows in blocks:
+            if last is None or last_t is None or rows[0] - last_t > restart_gap:
+                last = restart(rows[0], last)
+                restarted += 1
+            idx = torch.tensor(rows, dtype=torch.long, device=device)
+            n_seen = visible[idx].sum(-1).to(dtype)
+            q, cost = solve_frames(tree, last.expand(len(rows), -1), markers[idx], visible[idx], pidx,
+                                   iterations=iterations)
+            rms = torch.sqrt(cost / n_seen)
+            typical = float(np.median(recent)) if len(recent) >= block else None
+            if typical is not None and float(rms.max()) > max(restart_factor * typical, floor):
+                # the warm start has fallen into a worse basin (the wing folds fast): start afresh
+                fresh, fresh_cost = solve_frames(tree, restart(rows[0], last).expand(len(rows), -1), markers[idx],
+                                                 visible[idx], pidx, iterations=iterations)
+                better = fresh_cost < cost
+                q = torch.where(better.unsqueeze(-1), fresh, q)
+                rms = torch.where(better, torch.sqrt(fresh_cost / n_seen), rms)
+                restarted += 1
+            angles[idx] = q
+            last, last_t = q[-1], rows[-1]
+            recent = (recent + rms.tolist())[-64:]
+            bar.update(len(rows))
+        log.info("%s: %d blocks, %d restarts", tree.name, len(blocks), restarted)
+        bar.close()
+    else:
+        start = torch.as_tensor(start, dtype=dtype, device=device)
+        if start.shape != (T, tree.n_joints):
+            raise ValueError(f"start must be ({T}, {tree.n_joints}), got {tuple(start.shape)}")
+        idx = torch.tensor(fitted, dtype=torch.long, device=device)
+        begin = _fill_from_neighbours(start)[idx]
+        angles[idx], _ = solve_frames(tree, begin, markers[idx], visible[idx], pidx, iterations=iterations)
+    angles = _repair(tree, angles, markers, visible, pidx, restart_factor, restarts // 2, 2 * iterations, generator)
+
+    if smoothness > 0 and polish_iterations > 0:
+        angles = _smooth_pass(tree, angles, markers, visible, pidx, smoothness, polish_iterations)
+
+    fitted_mask = torch.isfinite(angles).all(-1)
+    residuals = torch.full((T, M), float("nan"), dtype=dtype, device=device)
+    if bool(fitted_mask.any()):
+        x = tree.point_positions(angles[fitted_mask], pidx)
+        dist = torch.linalg.vector_norm(x - markers[fitted_mask], dim=-1)
+        residuals[fitted_mask] = torch.where(visible[fitted_mask], dist, torch.full_like(dist, float("nan")))
+    unobserved = [j for j, seen in zip(tree.joint_names, observed.tolist()) if not seen]
+    return JointFit(list(tree.joint_names), angles, marker_names, points, residuals, frame_index, skipped,
+                    unobserved, time.perf_counter() - started, tree.length_unit)
+
+
+def _fill_from_neighbours(angles: torch.Tensor) -> torch.Tensor:
+    """NaN rows of ``(T, J)`` replaced by the nearest finite row before them (else after)."""
+    ok = torch.isfinite(angles).all(-1).tolist()
+    if not any(ok):
+        return torch.zeros_like(angles)
+    out = angles.clone()
+    last = next(t for t, good in enumerate(ok) if good)
+    for t, good in enumerate(ok):
+        if good:
+            last = t
+        else:
+            out[t] = angles[last]
+    return out
+
+
+def _residual_floor(markers: torch.Tensor, visible: torch.Tensor) -> float:
+    """RMS residuals below this never trigger a restart: 2% of the markers' typical spread
+    about their centroid (so the rule does not depend on the data's unit)."""
+    w = visible.to(markers.dtype).unsqueeze(-1)
+    y = torch.where(visible.unsqueeze(-1), markers, torch.zeros_like(markers))
+    centroid = (y * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp_min(1)
+    spread = torch.sqrt((((y - centroid) * w) ** 2).sum((1, 2)) / visible.sum(1).clamp_min(1))
+    spread = spread[visible.sum(1) >= 2]
+    return 0.02 * float(spread.median()) if len(spread) else 0.0
+
+
+def _frame_rms(tree, angles, markers, visible, pidx) -> torch.Tensor:
+    """``(T,)`` RMS marker residual of every frame (NaN for frames not fitted)."""
+    x = tree.point_positions(_fill_from_neighbours(angles), pidx)
+    sq = ((x - markers) ** 2).sum(-1)
+    sq = torch.where(visible, sq, torch.zeros_like(sq))
+    rms = torch.sqrt(sq.sum(-1) / visible.sum(-1).clamp_min(1))
+    return torch.where(torch.isfinite(angles).all(-1), rms, torch.full_like(rms, float("nan")))
+
+
+def _repair(tree, angles, markers, visible, pidx, factor, restarts, iterations, generator):
+    """Refit, from random starts and from their neighbours' solutions at once, the frames whose
+    RMS residual exceeds ``factor`` times the median: warm starts can fall into a worse basin
+    when the wing folds fast."""
+    rms = _frame_rms(tree, angles, markers, visible, pidx)
+    typical = torch.nanmedian(rms)
+    threshold = max(float(factor * typical), _residual_floor(markers, visible))
+    bad = torch.nonzero(rms > threshold).flatten()
+    if len(bad) == 0:
+        return angles
+    filled = _fill_from_neighbours(angles)
+    T = angles.shape[0]
+    candidates = [filled[bad], filled[(bad - 1).clamp(min=0)], filled[(bad + 1).clamp(max=T - 1)],
+                  tree.zero(len(bad), dtype=angles.dtype)]
+    candidates += [_random_starts(tree, len(bad), generator, angles) for _ in range(restarts)]
+    k = len(candidates)
+    starts = torch.stack(candidates, dim=1).reshape(len(bad) * k, -1)
+    target = markers[bad].repeat_interleave(k, dim=0)
+    seen = visible[bad].repeat_interleave(k, dim=0)
+    q, cost = solve_frames(tree, starts, target, seen, pidx, iterations=iterations)
+    cost = cost.reshape(len(bad), k)
+    best = torch.argmin(cost, dim=1)
+    q = q.reshape(len(bad), k, -1)[torch.arange(len(bad)), best]
+    old = rms[bad] ** 2 * visible[bad].sum(-1)
+    better = cost[torch.arange(len(bad)), best] < old
+    angles = angles.clone()
+    angles[bad[better]] = q[better]
+    log.info("repaired %d of %d frames with RMS residual over %.3g", int(better.sum()), len(bad), threshold)
+    return angles
+
+
+def _smooth_pass(tree, angles, markers, visible, pidx, weight, iterations):
+    """Refine all fitted frames together, each pulled to the mean of its fitted neighbours."""
+    ok = torch.isfinite(angles).all(-1)
+    idx = torch.nonzero(ok).flatten()
+    q = angles[idx]
+    prev_ok = torch.zeros_like(ok)
+    prev_ok[1:] = ok[:-1]
+    next_ok = torch.zeros_like(ok)
+    next_ok[:-1] = ok[1:]
+    both = (prev_ok & next_ok)[idx]
+    for _ in range(max(1, iterations // 2)):
+        full = angles.clone()
+        full[idx] = q
+        neighbours = 0.5 * (full.roll(1, 0) + full.roll(-1, 0))[idx]
+        prior = torch.where(both.unsqueeze(-1), neighbours, q)
+        q, _ = solve_frames(tree, q, markers[idx], visible[idx], pidx, iterations=2, prior=prior,
+                            prior_weight=weight)
+    angles = angles.clone()
+    angles[idx] = q
+    return angles

@@ -1,0 +1,94 @@
+"""A whole marker recording to joint angles: choose markers, calibrate the skeleton, fit.
+
+This is what ``torch-gpdm kinematics fit`` runs: markers are paired with skeleton points
+(:func:`~kinematics.markers.resolve_markers`), the link lengths are set to the recording's median
+segment lengths, the joint angles are fitted frame by frame, and (by default) the DH twists and
+marker offsets are calibrated on the whole trial and the angles fitted again with them.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from .calibration import (
+    SegmentLength,
+    calibrate_lengths,
+    refine_constants,
+    wing_constants,
+)
+from .dh import KinematicTree
+from .fitting import JointFit, fit_joint_angles
+from .markers import MarkerTrajectory, resolve_markers
+
+__all__ = ["CALIBRATIONS", "TrialFit", "fit_trial"]
+
+log = logging.getLogger(__name__)
+
+#: ``none``: the skeleton as given; ``lengths``: median segment lengths; ``constants``: lengths,
+#: then DH twists and marker offsets calibrated on the whole trial
+CALIBRATIONS = ("none", "lengths", "constants")
+
+
+@dataclass
+class TrialFit:
+    """The fitted trial: the joint fit, the calibrated skeleton and what calibration did."""
+
+    fit: JointFit
+    tree: KinematicTree
+    lengths: dict[str, SegmentLength]
+    calibration: str
+    calibration_cost: list[float]
+    seconds: float
+
+    def report(self) -> dict:
+        """The fit's summary plus the calibration (segment lengths measured or scaled)."""
+        out = self.fit.summary()
+        out["seconds"] = float(self.seconds)
+        out["skeleton"] = self.tree.name
+        out["calibration"] = self.calibration
+        out["segment_lengths"] = {name: {"length": s.length, "measured": s.measured, "frames": s.frames,
+                                         "std": s.std if s.measured else None}
+                                  for name, s in self.lengths.items()}
+        return out
+
+
+def fit_trial(tree: KinematicTree, trajectory: MarkerTrajectory, *, markers: Sequence[str] | None = None,
+              mapping: Mapping[str, str] | None = None, calibration: str = "constants", smoothness: float = 0.0,
+              progress: bool = False, **fit_options) -> TrialFit:
+    """Fit ``tree`` to a recording (see the module docstring).
+
+    Args:
+        tree: the skeleton (not changed; a calibrated copy is returned).
+        trajectory: the markers.
+        markers, mapping: which markers and how they map to points (see ``resolve_markers``).
+        calibration: one of :data:`CALIBRATIONS`.
+        smoothness: weight of the temporal smoothness pass of the final fit.
+        fit_options: passed to :func:`~kinematics.fitting.fit_joint_angles`.
+    """
+    if calibration not in CALIBRATIONS:
+        raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
+    started = time.perf_counter()
+    names, points = resolve_markers(tree, trajectory.names, markers=markers, mapping=mapping)
+    chosen = trajectory.select(names)
+    point_marker = dict(zip(points, names))
+    lengths: dict[str, SegmentLength] = {}
+    if calibration == "none":
+        tree = tree.copy()
+    else:
+        tree, lengths = calibrate_lengths(tree, chosen, point_marker)
+    positions = torch.as_tensor(chosen.positions, dtype=tree.theta.dtype, device=tree.theta.device)
+    options = {"marker_names": names, "frame_index": chosen.frame_index, "progress": progress, **fit_options}
+    history: list[float] = []
+    first = fit_joint_angles(tree, positions, points, smoothness=smoothness, **options)
+    fit = first
+    if calibration == "constants":
+        refined, history = refine_constants(tree, first.angles, positions, points, wing_constants(tree))
+        fit = fit_joint_angles(tree, positions, points, smoothness=smoothness, start=refined, **options)
+    seconds = time.perf_counter() - started
+    log.info("%s: fitted %d frames in %.2f s", trajectory.source, fit.angles.shape[0], seconds)
+    return TrialFit(fit, tree, lengths, calibration, history, seconds)
