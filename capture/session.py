@@ -6,6 +6,7 @@ Manifest (``session.toml`` or ``session.json`` in the session folder; paths rela
     fps = 120.0                       # optional: checked against every video
     calibration = "calibration.toml"  # optional: a CameraRig file
     board = "charuco.toml"            # optional: a board file, or an inline [board] table
+    sync_log = "sync_log.json"        # optional: the dongle's command log (found by default)
 
     [[cameras]]
     name = "cam01"
