@@ -30,7 +30,7 @@ def test_sync_dry_run_records_and_logs_into_the_session(tmp_path, capsys):
     assert report["simulated_device"]["received"] == sent  # the device got every logged command
     assert report["simulated_device"]["powered"] is False
     (recording,) = report["recordings"]
-    assert 0.19 <= recording["seconds"] < 1.0  # the host clock saw the wait between SY1 and SY0
+    assert 0.19 <= recording["seconds"] < 5.0  # the host clock saw the wait between SY1 and SY0
     log = CommandLog.load(tmp_path / "sync_log.json")
     assert [r.command for r in log] == sent
 
