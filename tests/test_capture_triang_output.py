@@ -69,3 +69,19 @@ def test_bad_trajectories_are_named(tmp_path):
         read_markers_csv(tmp_path / "x.csv")
     with pytest.raises(FileNotFoundError, match="nope.csv"):
         read_markers_csv(tmp_path / "nope.csv")
+
+
+def test_toml_writer_output_parses_back(tmp_path):
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        tomllib = pytest.importorskip("tomli")
+    from capture.io import write_toml
+
+    data = {"name": "flight \"01\"", "fps": 120.0, "ok": True, "skip": None, "matrix": np.eye(2),
+            "board": {"columns": 4, "nested": {"x": [1, 2]}}, "cameras": [{"name": "a", "offset": -1},
+                                                                          {"name": "b", "subframe": 0.25}]}
+    parsed = tomllib.loads(write_toml(tmp_path / "s.toml", data).read_text())
+    assert parsed == {"name": 'flight "01"', "fps": 120.0, "ok": True, "matrix": [[1.0, 0.0], [0.0, 1.0]],
+                      "board": {"columns": 4, "nested": {"x": [1, 2]}},
+                      "cameras": [{"name": "a", "offset": -1}, {"name": "b", "subframe": 0.25}]}
