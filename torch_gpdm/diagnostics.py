@@ -95,12 +95,15 @@ def split_rhat(samples) -> torch.Tensor:
 
 def summarize(samples, *, accept_prob=None, divergences=None, seconds: float | None = None) -> dict:
     """A JSON-ready summary: ``ess_min``, ``ess_median``, ``rhat_max`` (over the coordinates that
-    moved; ``None`` when none did), ``frozen_dims`` (how many never moved), ``draws``, ``chains`` and,
+    moved; ``None`` when none did or with under 4 draws per chain), ``frozen_dims`` (how many never moved), ``draws``, ``chains`` and,
     when given, ``acceptance`` (mean of ``accept_prob``), ``divergences`` (their total),
     ``seconds`` and ``ess_per_second``."""
-    ess = effective_sample_size(samples).reshape(-1)
-    rhat = split_rhat(samples).reshape(-1)
     shape = tuple(samples.shape)
+    if len(shape) >= 2 and shape[1] < 4:  # too short to estimate: report the counts, no estimates
+        ess = rhat = torch.full((1,), math.nan, dtype=torch.float64)
+    else:
+        ess = effective_sample_size(samples).reshape(-1)
+        rhat = split_rhat(samples).reshape(-1)
     moving = ~torch.isnan(ess)  # coordinates that never moved have no ESS or R-hat
     report = {
         "chains": int(shape[0]),

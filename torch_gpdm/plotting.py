@@ -375,3 +375,31 @@ def plot_loss(history, path=None) -> Figure:
         axes.set_title(f"objective {values[0]:.6g} → {values[-1]:.6g} in {values.size - 1} rounds",
                        fontsize="medium")
     return _finish(figure, path)
+
+
+def plot_trajectory_samples(model, samples, *, max_samples: int = 30, path=None, title: str | None = None) -> Figure:
+    """The paper's Fig. 2 for HMC trajectory samples: training latents (blue, arrows for the
+    direction of motion), the mean prediction (red) and up to ``max_samples`` sampled
+    trajectories (green), 2-D, 3-D, or pairs of axes for q >= 4 (see :func:`plot_latent_space`).
+
+    Args:
+        model: the fitted :class:`~torch_gpdm.GPDM` the samples came from.
+        samples: a :class:`~torch_gpdm.sampling.TrajectorySamples` (``latents (S, T, q)``,
+            ``mean_prediction (T, q)``, ``start (order, q)``); each drawn line begins at the fixed
+            start states, so it visibly continues the training trajectory.
+        max_samples: draw at most this many samples, evenly spaced through the draws.
+        path: if given, also write the figure there (atomically).
+        title: figure title; default names q and the number of samples.
+    """
+    if isinstance(max_samples, bool) or int(max_samples) != max_samples or max_samples < 1:
+        raise ValueError(f"max_samples must be a positive integer, got {max_samples!r}")
+    latents = torch.as_tensor(samples.latents).detach()
+    total = latents.shape[0]
+    if total > max_samples:
+        latents = latents[torch.linspace(0, total - 1, int(max_samples)).round().long()]
+    start = torch.as_tensor(samples.start).detach()
+    drawn = torch.cat([start.expand(latents.shape[0], *start.shape), latents], dim=1)
+    mean = torch.cat([start, torch.as_tensor(samples.mean_prediction).detach()])
+    if title is None:
+        title = f"GPDM latent space (q = {model.latent_dim}): {total} HMC trajectory samples"
+    return plot_latent_space(model, simulated=mean, samples=drawn, path=path, title=title)

@@ -29,6 +29,8 @@ log = logging.getLogger("torch_gpdm.cli")
 #: modules of ``torch_gpdm.app`` that add their own subcommands through ``register(commands)``
 COMMAND_MODULES: tuple[str, ...] = (
     # one module name per line, e.g. "sample_cli",
+    "kinematics_cli",
+    "sample_cli",
     "capture_cli",
 )
 

@@ -1,0 +1,177 @@
+"""Trajectory sampling (TPAMI section 5.1) on the GPDM of the reference walk.
+
+Known values: the dynamics log-density of ``[X; X*]`` from ``reference_gpdm`` (plain numpy,
+written from docs/gpdm-objective.md); for one new step the exact Gaussian conditional of the
+reference's one-step prediction (its mean and variance, then a K-S test); the reference data's
+own range and the observation GP's predictive band for "near the manifold".
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import reference_gpdm as ref
+import torch
+from conftest import require_file
+from scipy import stats
+
+from torch_gpdm import GPDM
+from torch_gpdm.hmc import HMCState
+from torch_gpdm.sampling import TrajectoryTarget, require_dynamics, sample_trajectories
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*constant data columns:UserWarning")
+
+REFERENCE = "wang_gpdm_reference/example_model.npz"
+
+
+@pytest.fixture(scope="module")
+def walk():
+    with np.load(require_file(REFERENCE)) as data:
+        return {k: data[k] for k in data.files}
+
+
+def model_of(walk, model_type=None) -> GPDM:
+    a = walk
+    model_type = a["modelType"] if model_type is None else model_type
+    return GPDM.from_wang(a["Y"], a["X"], a["theta"], thetad_for(walk, model_type), a["w"], a["segments"],
+                          model_type)
+
+
+def thetad_for(walk, model_type):
+    """The reference's linear+RBF ``[lin, gamma, amp, beta]``, cut down to the model's kernel."""
+    lin, gamma, amp, beta = np.asarray(walk["thetad"], dtype=np.float64).ravel()
+    kernel = int(np.asarray(model_type).ravel()[2])
+    return {1: np.array([gamma, amp, beta]), 2: np.array([lin, beta]), 5: np.array([lin, gamma, amp, beta])}[kernel]
+
+
+def reference_log_prob(walk, model_type, start, new):
+    """L_dyn of the training latents plus a second sequence ``[start; new]``, by the numpy reference."""
+    joint = np.concatenate([walk["X"], start, new])
+    dummy = np.zeros((len(joint), 2))  # L_dyn does not depend on Y
+    terms = ref.log_posterior_terms(dummy, joint, walk["theta"], thetad_for(walk, model_type), np.ones(2),
+                                    [1, len(walk["X"]) + 1], model_type)
+    return terms["L_dyn"]
+
+
+@pytest.mark.parametrize("model_type", [(0, 1, 5), (2, 0, 5), (2, 1, 1), (1, 1, 5)])
+def test_target_is_the_dynamics_density_of_the_joint_latents(walk, model_type):
+    model = model_of(walk, model_type)
+    order = 1 if model_type[0] == 2 else 2
+    target = TrajectoryTarget(model, 7)
+    generator = torch.Generator().manual_seed(0)
+    new = target.mean_prediction + 0.05 * torch.randn(3, 7, 3, dtype=torch.float64, generator=generator)
+    values = target.log_prob(new)
+    start = walk["X"][-order:]
+    expected = [reference_log_prob(walk, model_type, start, n.numpy()) for n in new]
+    np.testing.assert_allclose(values.numpy(), expected, rtol=1e-10)
+    # another start: any (order, q) states
+    target = TrajectoryTarget(model, 7, start=walk["X"][10:10 + order])
+    expected = reference_log_prob(walk, model_type, walk["X"][10:10 + order], new[0].numpy())
+    assert float(target.log_prob(new[0])) == pytest.approx(expected, rel=1e-10)
+
+
+def test_target_gradient_matches_finite_differences(walk):
+    target = TrajectoryTarget(model_of(walk), 4)
+    x = target.flatten(target.mean_prediction).unsqueeze(0) + 0.01
+    assert torch.autograd.gradcheck(target, (x.requires_grad_(),), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_one_new_step_has_the_exact_gaussian_conditional(walk):
+    """For T = 1 the new state only enters as a dynamics output: its density is the one-step
+    predictive Gaussian N(mean, var I) of the training dynamics, known from the reference."""
+    model = model_of(walk)
+    X = walk["X"]
+    mean, var = ref.one_step(X, walk["segments"], walk["modelType"], walk["thetad"], X[-1], X[-2])
+    mean, sd = mean[0], math.sqrt(var[0])
+    result = sample_trajectories(model, 1, samples=400, chains=4, warmup=200, n_steps=10,
+                                 generator=torch.Generator().manual_seed(1))
+    draws = result.latents[:, 0].numpy()  # (1600, 3)
+    summary = result.summary()
+    assert summary["ess_min"] > 400 and summary["rhat_max"] < 1.02
+    assert np.abs(draws.mean(0) - mean).max() < 4 * sd / math.sqrt(summary["ess_min"])
+    np.testing.assert_allclose(draws.std(0), sd, rtol=0.1)
+    for j in range(3):
+        assert stats.kstest(draws[::2, j], stats.norm(mean[j], sd).cdf).pvalue > 1e-3
+
+
+def near_manifold(walk, latents, obs_var):
+    """For sampled latents ``(S, T, q)`` and their projections' variance ``(S, T, D)``, the
+    fractions of frames (a) whose observation predictive variance stays below a quarter of the
+    far-from-data prior variance ``(amp + 1/beta) / w^2`` in every channel, the band the model
+    draws around the data, and (b) that lie within one length scale ``1/sqrt(gamma)`` of the
+    observation kernel from some training latent."""
+    theta = np.asarray(walk["theta"]).ravel()
+    w = np.asarray(walk["w"]).ravel()
+    prior_var = (theta[1] + 1.0 / theta[2]) / w**2
+    confident = (obs_var < 0.25 * prior_var).all(-1).mean()
+    flat = latents.reshape(-1, latents.shape[-1])
+    nearest = np.sqrt(((flat[:, None, :] - walk["X"][None]) ** 2).sum(-1)).min(1)
+    close = (nearest < 1.0 / math.sqrt(theta[0])).mean()
+    return confident, close
+
+
+def test_trajectory_samples_stay_near_the_manifold(walk):
+    model = model_of(walk)
+    result = sample_trajectories(model, 20, samples=15, chains=2, warmup=40, n_steps=30,
+                                 generator=torch.Generator().manual_seed(2))
+    assert result.chains.shape == (2, 15, 20, 3) and result.obs_mean.shape == (30, 20, 50)
+    assert torch.isfinite(result.latents).all() and torch.isfinite(result.obs_var).all()
+    confident, close = near_manifold(walk, result.latents.numpy(), result.obs_var.numpy())
+    assert confident == 1.0 and close == 1.0
+    assert result.summary()["latent_spread"] > 0  # the samples do move off the mean prediction
+    # the check can fail: latents scattered at random over the latent box are off the manifold
+    scattered = torch.randn(30, 20, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * 2.0
+    confident, close = near_manifold(walk, scattered.numpy(), model.project(scattered)[1].numpy())
+    assert confident < 0.5 and close < 0.5
+
+
+@pytest.mark.slow
+def test_long_trajectory_samples_stay_near_the_manifold_slow(walk):
+    model = model_of(walk)
+    result = sample_trajectories(model, 100, samples=30, chains=4, warmup=150, n_steps=20, adapt_mass=True,
+                                 generator=torch.Generator().manual_seed(4))
+    confident, close = near_manifold(walk, result.latents.numpy(), result.obs_var.numpy())
+    assert confident > 0.99 and close > 0.99
+    assert result.summary()["divergences"] == 0
+
+
+def test_resumed_trajectory_sampling_equals_uninterrupted(walk, tmp_path):
+    model = model_of(walk)
+    options = {"chains": 2, "warmup": 6, "n_steps": 5}
+    whole = sample_trajectories(model, 5, samples=8, generator=torch.Generator().manual_seed(5), **options)
+    first = sample_trajectories(model, 5, samples=3, generator=torch.Generator().manual_seed(5), **options)
+    torch.save(first.result.state.state_dict(), tmp_path / "state.pt")
+    state = HMCState.from_state_dict(torch.load(tmp_path / "state.pt", weights_only=True))
+    second = sample_trajectories(model, 5, samples=5, state=state, **options)
+    assert torch.equal(torch.cat([first.chains, second.chains], dim=1), whole.chains)
+
+
+def test_a_model_without_dynamics_is_named(walk):
+    class GPLVM(torch.nn.Module):
+        X = torch.zeros(5, 2)
+
+    with pytest.raises(TypeError, match="needs a GPDM with learned dynamics"):
+        sample_trajectories(GPLVM(), 5)
+    with pytest.raises(TypeError, match="needs a GPDM"):
+        require_dynamics(object())
+
+
+@pytest.mark.parametrize("options, match", [({"steps": 0}, "steps"), ({"steps": 5, "chains": 0}, "chains"),
+                                            ({"steps": 5, "start": np.zeros((2, 4))}, "start"),
+                                            ({"steps": 5, "start": np.full((2, 3), np.nan)}, "NaN")])
+def test_bad_trajectory_options_are_named(walk, options, match):
+    with pytest.raises(ValueError, match=match):
+        sample_trajectories(model_of(walk), samples=1, warmup=0, **options)
+
+
+def test_wrong_state_for_this_target_is_named(walk):
+    model = model_of(walk)
+    first = sample_trajectories(model, 4, samples=1, chains=2, warmup=0, n_steps=2)
+    with pytest.raises(ValueError, match="state holds chains"):
+        sample_trajectories(model, 6, samples=1, chains=2, warmup=0, state=first.result.state)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a good resume raises nothing
+        sample_trajectories(model, 4, samples=1, chains=2, warmup=0, n_steps=2, state=first.result.state)

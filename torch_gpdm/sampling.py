@@ -1,0 +1,347 @@
+"""Sampling a trained GPDM with HMC: new latent trajectories (TPAMI section 5.1) and,
+optionally, the hyperparameters (and latents) given the data.
+
+Trajectory sampling, as the original code does it: a new trajectory ``X* (T, q)`` is appended to
+the training latents as a new sequence whose first ``order`` states are fixed (the ``start``),
+the training latents and every hyperparameter are held fixed, and the target is the
+(unbalanced) dynamics log-density of ``[X; start; X*]`` including the first-state priors.
+Chains start from the mean prediction. :class:`TrajectoryTarget` evaluates that density for a
+batch of chains at once: the training block of the joint kernel is factored once, and each
+evaluation only conditions the new pairs on it (a ``T x T`` Schur complement per chain).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import torch
+from torch.func import functional_call
+
+from .constraints import LOG_LOWER, LOG_UPPER
+from .dynamics import DynamicsIndex
+from .hmc import HMCResult, HMCState, run_hmc
+from .linalg import safe_cholesky
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def require_dynamics(model, what: str = "trajectory sampling") -> None:
+    """Raise a clear ``TypeError``/``ValueError`` unless ``model`` is a GPDM with learned dynamics."""
+    missing = [name for name in ("X", "dyn_kernel", "spec", "index", "dynamics_pairs") if not hasattr(model, name)]
+    if missing:
+        raise TypeError(
+            f"{what} needs a GPDM with learned dynamics; {type(model).__name__} has no {', '.join(missing)} "
+            "(a model without a dynamics GP, such as a plain GPLVM, has no trajectory density): fit a "
+            "torch_gpdm.GPDM first"
+        )
+    if model.index.current.numel() == 0:
+        raise ValueError(f"{what}: the model has no dynamics pairs (every training sequence is too short)")
+
+
+def _start_states(model, start) -> torch.Tensor:
+    """``(order, q)`` fixed first states; default the last ``order`` training frames."""
+    order, q = model.spec.order, model.latent_dim
+    if start is None:
+        return model.X.detach()[-order:].clone()
+    start = torch.as_tensor(start, dtype=model.X.dtype, device=model.X.device).detach()
+    if start.ndim == 1:
+        start = start.unsqueeze(0)
+    if start.ndim != 2 or start.shape[1] != q or start.shape[0] < order:
+        raise ValueError(f"start must hold the {order} first state(s) as ({order}, q={q}), got shape {tuple(start.shape)}")
+    if not torch.isfinite(start).all():
+        raise ValueError("start contains NaN or inf")
+    return start[-order:].clone()
+
+
+class TrajectoryTarget:
+    """Log-density of new latent trajectories given a trained GPDM, batched over chains.
+
+    Args:
+        model: a trained :class:`~torch_gpdm.GPDM` (its latents and hyperparameters are
+            copied now; later changes to the model do not affect the target).
+        steps: ``T``, the number of new (free) states.
+        start: the fixed first ``order`` states ``(order, q)``; default the last ``order``
+            training frames, so that ``X*`` continues the training data.
+
+    Calling the target on ``x (C, T*q)`` (flattened trajectories, one row per chain) returns
+    ``(C,)`` log-densities, differentiable in ``x``; :meth:`log_prob` takes ``(..., T, q)``.
+    A chain whose conditional kernel cannot be factored gets ``-inf``.
+    """
+
+    def __init__(self, model, steps: int, *, start=None):
+        require_dynamics(model)
+        if isinstance(steps, bool) or int(steps) != steps or steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {steps!r}")
+        self.steps, self.latent_dim = int(steps), model.latent_dim
+        self.spec = model.spec
+        self.start = _start_states(model, start)
+        self.kernel = copy.deepcopy(model.dyn_kernel).requires_grad_(False)
+        with torch.no_grad():
+            latents = model.X.detach()
+            inputs, outputs = model.dynamics_pairs(latents)
+            factor = safe_cholesky(self.kernel.matrix(inputs), what="dynamics kernel K_X")
+            self.train_inputs, self.train_factor = inputs, factor
+            self.train_alpha = torch.cholesky_solve(outputs, factor)
+            self.train_logdet = 2.0 * torch.log(factor.diagonal()).sum()
+            self.train_quad = (outputs * self.train_alpha).sum()
+            self.noise = self.kernel.noise.detach()
+            self.mean_prediction = model.mean_trajectory(self.steps, start=self.start)
+            # The first-state priors of every sequence (training and new) are constants here.
+            starts = model.index.starts
+            first = torch.cat([latents[starts], self.start[:1]])
+            prior = -0.5 * first.numel() * LOG_2PI - 0.5 * (first * first).sum()
+            if self.spec.order == 2:
+                second = torch.cat([latents[starts + 1], self.start[1:2]])
+                step = second - first
+                prior = prior - 0.5 * step.numel() * LOG_2PI - 0.5 * (step * step).sum()
+        self.n_pairs = inputs.shape[0] + self.steps
+        self.constant = float(prior) - 0.5 * self.latent_dim * self.n_pairs * LOG_2PI
+        self.new_index = DynamicsIndex.build([self.spec.order + self.steps], self.spec.order, device=latents.device)
+
+    @property
+    def dim(self) -> int:
+        """Number of free coordinates, ``T * q``."""
+        return self.steps * self.latent_dim
+
+    def flatten(self, trajectories: torch.Tensor) -> torch.Tensor:
+        """``(..., T, q)`` -> ``(..., T*q)``."""
+        return trajectories.reshape(*trajectories.shape[:-2], self.dim)
+
+    def unflatten(self, flat: torch.Tensor) -> torch.Tensor:
+        """``(..., T*q)`` -> ``(..., T, q)``."""
+        return flat.reshape(*flat.shape[:-1], self.steps, self.latent_dim)
+
+    def __call__(self, flat: torch.Tensor) -> torch.Tensor:
+        """Log-density ``(C,)`` of flattened trajectories ``(C, T*q)``, differentiable."""
+        if flat.ndim != 2 or flat.shape[1] != self.dim:
+            raise ValueError(f"trajectory target takes (C, T*q) = (C, {self.dim}), got {tuple(flat.shape)}")
+        return self.log_prob(self.unflatten(flat))
+
+    def log_prob(self, trajectories: torch.Tensor) -> torch.Tensor:
+        """Dynamics log-density of ``[X; start; X*]`` for ``trajectories (..., T, q)``; ``(...)``."""
+        shape = (self.steps, self.latent_dim)
+        if trajectories.ndim < 2 or tuple(trajectories.shape[-2:]) != shape:
+            raise ValueError(f"trajectories must be (..., T, q) = (..., {shape[0]}, {shape[1]}), "
+                             f"got {tuple(trajectories.shape)}")
+        batch = trajectories.shape[:-2]
+        x = trajectories.reshape(-1, *shape)
+        chains = x.shape[0]
+        states = torch.cat([self.start.expand(chains, *self.start.shape), x], dim=1)  # (C, order+T, q)
+        inputs, outputs = self.new_index.pairs(states.transpose(0, 1), self.spec)  # (T, C, .)
+        inputs, outputs = inputs.transpose(0, 1), outputs.transpose(0, 1)
+        cross = self.kernel.cross(inputs, self.train_inputs)  # (C, T, Np)
+        solved = torch.linalg.solve_triangular(self.train_factor, cross.transpose(-1, -2), upper=False)
+        eye = torch.eye(self.steps, dtype=x.dtype, device=x.device)
+        schur = self.kernel.cross(inputs, inputs) + self.noise * eye - solved.transpose(-1, -2) @ solved
+        factor, info = torch.linalg.cholesky_ex(schur)
+        ok = info == 0
+        factor = torch.where(ok[:, None, None], factor, eye)  # a failed chain gets -inf below
+        residual = outputs - cross @ self.train_alpha  # (C, T, q)
+        white = torch.linalg.solve_triangular(factor, residual, upper=False)
+        logdet = self.train_logdet + 2.0 * torch.log(factor.diagonal(dim1=-2, dim2=-1)).sum(-1)
+        quad = self.train_quad + (white * white).sum((-2, -1))
+        value = self.constant - 0.5 * self.latent_dim * logdet - 0.5 * quad
+        value = torch.where(ok, value, torch.full_like(value, -math.inf))
+        return value.reshape(batch)
+
+
+@dataclass
+class TrajectorySamples:
+    """Sampled trajectories and their projections.
+
+    ``chains (C, n, T, q)`` draws per chain; ``latents (C*n, T, q)`` the same, chain-major;
+    ``obs_mean``/``obs_var (C*n, T, D)`` their projections to observation space (data units);
+    ``mean_prediction (T, q)`` the starting point; ``start (order, q)`` the fixed first states;
+    ``result`` the :class:`~torch_gpdm.hmc.HMCResult` (diagnostics, ``state`` to resume).
+    """
+
+    chains: torch.Tensor
+    obs_mean: torch.Tensor
+    obs_var: torch.Tensor
+    mean_prediction: torch.Tensor
+    start: torch.Tensor
+    result: HMCResult
+
+    @property
+    def latents(self) -> torch.Tensor:
+        return self.chains.reshape(-1, *self.chains.shape[2:])
+
+    @property
+    def latent_spread(self) -> float:
+        """Posterior sd of the latent states, averaged over steps and dimensions."""
+        return float(self.latents.std(dim=0).mean()) if self.latents.shape[0] > 1 else math.nan
+
+    @property
+    def observation_spread(self) -> float:
+        """Sd of the projected means across samples, averaged over steps and channels (data units)."""
+        return float(self.obs_mean.std(dim=0).mean()) if self.obs_mean.shape[0] > 1 else math.nan
+
+    def summary(self) -> dict:
+        """The HMC diagnostics (``acceptance``, ``ess_min``, ``rhat_max``, ``seconds``, ...) and the spreads."""
+        report = self.result.summary()
+        report.update(steps=int(self.chains.shape[2]), latent_dim=int(self.chains.shape[3]),
+                      samples=int(self.latents.shape[0]), latent_spread=self.latent_spread,
+                      observation_spread=self.observation_spread)
+        return report
+
+
+def sample_trajectories(
+    model,
+    steps: int,
+    samples: int = 20,
+    *,
+    chains: int = 4,
+    warmup: int = 100,
+    n_steps: int = 100,
+    thin: int = 1,
+    start=None,
+    init_jitter: float = 0.0,
+    generator: torch.Generator | None = None,
+    state: HMCState | None = None,
+    progress: bool = False,
+    **hmc_options,
+) -> TrajectorySamples:
+    """Sample new latent trajectories from a trained GPDM with HMC (TPAMI section 5.1).
+
+    Args:
+        model: a trained :class:`~torch_gpdm.GPDM`.
+        steps: ``T``, new states per trajectory.
+        samples: draws kept per chain.
+        chains: independent chains, batched.
+        warmup: adapting transitions (discarded).
+        n_steps: leapfrog steps per transition (the original used 100).
+        thin: keep every ``thin``-th draw.
+        start: fixed first states ``(order, q)``; default the end of the training data.
+        init_jitter: sd of Gaussian noise added to the mean prediction to start each chain
+            (0: all chains start exactly at the mean prediction, as the original).
+        generator: source of randomness (seed it for reproducibility).
+        state: a previous ``result.state`` to continue that run (same model, steps, start).
+        progress: show a progress bar.
+        hmc_options: more :class:`~torch_gpdm.hmc.HMC` options, e.g.
+            ``adapt_step_size="band", accept_band=(0.6, 0.9)`` (the original's rule),
+            ``target_accept``, ``adapt_mass``, ``step_size``.
+
+    Returns:
+        :class:`TrajectorySamples` with the draws, their projections and the diagnostics.
+    """
+    target = TrajectoryTarget(model, steps, start=start)
+    if isinstance(chains, bool) or int(chains) != chains or chains < 1:
+        raise ValueError(f"chains must be a positive integer, got {chains!r}")
+    generator = generator if generator is not None else torch.Generator(device=model.X.device).manual_seed(0)
+    initial = target.flatten(target.mean_prediction).expand(int(chains), target.dim).clone()
+    if init_jitter:
+        initial = initial + init_jitter * torch.randn(initial.shape, dtype=initial.dtype, device=initial.device,
+                                                      generator=generator)
+    if state is not None and tuple(state.position.shape) != tuple(initial.shape):
+        raise ValueError(f"state holds chains {tuple(state.position.shape)}, expected {tuple(initial.shape)} "
+                         "(chains, T*q) for this model and steps")
+    result = run_hmc(target, initial, samples=samples, warmup=warmup, thin=thin, generator=generator, state=state,
+                     progress=progress, n_steps=n_steps, **hmc_options)
+    draws = target.unflatten(result.samples)  # (C, n, T, q)
+    obs_mean, obs_var = model.project(draws.reshape(-1, steps, model.latent_dim))
+    return TrajectorySamples(draws, obs_mean, obs_var, target.mean_prediction, target.start, result)
+
+
+# ------------------------------------------------------------ hyperparameters
+class HyperparameterTarget:
+    """Log posterior of a trained GPDM as a function of its log-hyperparameters (and, with
+    ``latents=True``, its latent positions), the weights ``w`` fixed at their trained values.
+
+    Coordinates, in order: the dynamics kernel's log parameters, the observation kernel's free
+    log parameters (``gamma``, ``beta``; ``amp`` stays fixed at 1), then ``X`` flattened.
+    ``names`` labels them. Evaluates ``x (C, k)`` chain by chain (the objective is an
+    ``N x N`` factorisation each); log values outside ``[ln 1e-6, ln 1e6]`` get ``-inf``.
+    """
+
+    def __init__(self, model, *, balance=1.0, latents: bool = False):
+        require_dynamics(model, "hyperparameter sampling")
+        self.model, self.balance, self.with_latents = model, balance, bool(latents)
+        obs = model.obs_kernel
+        self.obs_free = [i for i, n in enumerate(obs.names) if n not in obs.fixed]
+        self.names = [f"thetad.{n}" for n in model.dyn_kernel.names]
+        self.names += [f"theta.{obs.names[i]}" for i in self.obs_free]
+        self.n_hyper = len(self.names)
+        if self.with_latents:
+            self.names += [f"X[{t},{j}]" for t in range(model.n_frames) for j in range(model.latent_dim)]
+        self.obs_log_params = obs.log_params.detach().clone()
+        self.fixed = {"log_w": model.log_w.detach().clone(), "X": model.X.detach().clone()}
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    def initial(self) -> torch.Tensor:
+        """The trained model's values ``(k,)``."""
+        parts = [self.model.dyn_kernel.log_params.detach(), self.obs_log_params[self.obs_free]]
+        if self.with_latents:
+            parts.append(self.model.X.detach().reshape(-1))
+        return torch.cat(parts).clone()
+
+    def _params(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
+        n_dyn = self.model.dyn_kernel.log_params.numel()
+        obs = self.obs_log_params.clone()
+        obs[self.obs_free] = z[n_dyn:self.n_hyper]
+        params = {"dyn_kernel.log_params": z[:n_dyn], "obs_kernel.log_params": obs, **self.fixed}
+        if self.with_latents:
+            params["X"] = z[self.n_hyper:].reshape(self.fixed["X"].shape)
+        return params
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            raise ValueError(f"hyperparameter target takes (C, k) = (C, {self.dim}), got {tuple(x.shape)}")
+        values = []
+        for z in x:
+            hyper = z[: self.n_hyper]
+            if ((hyper < LOG_LOWER) | (hyper > LOG_UPPER)).any():
+                values.append(z.sum() * 0.0 - math.inf)
+                continue
+            objective = functional_call(self.model, self._params(z), args=(self.balance,))
+            values.append(-objective)
+        return torch.stack(values)
+
+    def constrained(self, draws: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Positive hyperparameter values by name from draws ``(..., k)``."""
+        return {name: torch.exp(draws[..., i]) for i, name in enumerate(self.names[: self.n_hyper])}
+
+
+def sample_hyperparameters(
+    model,
+    samples: int = 200,
+    *,
+    method: str = "hmc",
+    balance=1.0,
+    latents: bool = False,
+    chains: int | None = None,
+    warmup: int = 200,
+    generator: torch.Generator | None = None,
+    progress: bool = False,
+    **options,
+):
+    """Posterior samples of a trained model's hyperparameters (and latents) given the data.
+
+    ``method="hmc"`` runs :func:`~torch_gpdm.hmc.run_hmc` (``chains`` default 4, ``options`` go
+    to :class:`~torch_gpdm.hmc.HMC`, default ``n_steps=10, adapt_mass=True``); ``"emcee"`` runs
+    :func:`~torch_gpdm.ensemble.run_emcee` (``chains`` = walkers, default ``2 k + 2``; ``warmup``
+    is its burn-in). Chains start near the trained values. Returns ``(target, result)``:
+    :class:`HyperparameterTarget` (``names``, ``constrained(draws)``) and the sampler's result,
+    whose ``samples`` are ``(C, n, k)`` log values.
+    """
+    target = HyperparameterTarget(model, balance=balance, latents=latents)
+    generator = generator if generator is not None else torch.Generator().manual_seed(0)
+    centre = target.initial()
+    if method == "hmc":
+        chains = 4 if chains is None else chains
+        initial = centre + 1e-3 * torch.randn(chains, target.dim, dtype=centre.dtype, generator=generator)
+        options = {"n_steps": 10, "adapt_mass": True, **options}
+        return target, run_hmc(target, initial, samples=samples, warmup=warmup, generator=generator,
+                               progress=progress, **options)
+    if method == "emcee":
+        from .ensemble import run_emcee
+
+        walkers = 2 * target.dim + 2 if chains is None else chains
+        initial = centre + 1e-3 * torch.randn(walkers, target.dim, dtype=centre.dtype, generator=generator)
+        return target, run_emcee(target, initial, steps=samples, burn=warmup, generator=generator,
+                                 progress=progress, **options)
+    raise ValueError(f"method must be 'hmc' or 'emcee', got {method!r}")
