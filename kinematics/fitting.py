@@ -157,6 +157,8 @@ def solve_frames(tree: KinematicTree, q0: torch.Tensor, targets: torch.Tensor, v
     q = tree.clamp(q0)
     cost = _cost(tree, q, targets, weight, pidx, prior, prior_weight)
     lam = torch.full_like(cost, 1e-3)
+    # a frame fitted to rounding error is done, whatever its relative gain (tips seen alone)
+    exact = 1e-20 * ((targets * weight) ** 2).sum(dim=(-1, -2)).clamp_min(1e-300)
     eye = torch.eye(tree.n_joints, dtype=q.dtype, device=q.device)
     lower, upper = tree.lower.to(q), tree.upper.to(q)
     for _ in range(iterations):
@@ -188,7 +190,7 @@ def solve_frames(tree: KinematicTree, q0: torch.Tensor, targets: torch.Tensor, v
         cost = torch.where(better, trial_cost, cost)
         lam = torch.where(better, lam * 0.3, lam * 10.0).clamp(1e-9, 1e9)
         # a frame is done when its accepted step gains little, or steps keep failing under heavy damping
-        done = (better & (gain < tolerance)) | (~better & (lam > 1e4))
+        done = (better & (gain < tolerance)) | (~better & (lam > 1e4)) | (cost <= exact)
         if bool(done.all()):
             break
     return q, cost
@@ -219,7 +221,7 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
                      marker_names: Sequence[str] | None = None, frame_index=None, min_markers: int | None = None,
                      block: int = 8, iterations: int = 12, restarts: int = 32, restart_gap: int = 10,
                      restart_factor: float = 2.5, smoothness: float = 0.0, polish_iterations: int = 10,
-                     initial: torch.Tensor | None = None, start: torch.Tensor | None = None,
+                     initial: torch.Tensor | None = None, start: torch.Tensor | None = None, repair: bool = True,
                      seed: int = 0, progress: bool = False) -> JointFit:
     """Fit joint values to a marker trajectory (see the module docstring).
 
@@ -242,6 +244,8 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
         start: ``(T, J)`` starting values for every frame (e.g. a fit with other constants):
             all frames are then solved at once, without the sweep; NaN rows start from their
             nearest fitted neighbour.
+        repair: after the sweep, refit from random starts the frames whose RMS residual exceeds
+            ``restart_factor`` times the median (all such frames in one batch).
         seed: seed of the random starts.
         progress: show a progress bar.
     Raises:
@@ -288,7 +292,7 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
         starts = torch.cat(starts)
         n = starts.shape[0]
         q, cost = solve_frames(tree, starts, markers[t].expand(n, M, 3), visible[t].expand(n, M), pidx,
-                               iterations=4 * iterations)
+                               iterations=3 * iterations)
         return q[torch.argmin(cost)]
 
     if start is None:
@@ -336,7 +340,9 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
         idx = torch.tensor(fitted, dtype=torch.long, device=device)
         begin = _fill_from_neighbours(start)[idx]
         angles[idx], _ = solve_frames(tree, begin, markers[idx], visible[idx], pidx, iterations=iterations)
-    angles = _repair(tree, angles, markers, visible, pidx, restart_factor, restarts // 2, 2 * iterations, generator)
+    if repair:
+        angles = _repair(tree, angles, markers, visible, pidx, restart_factor, restarts // 2, 2 * iterations,
+                         generator)
 
     if smoothness > 0 and polish_iterations > 0:
         angles = _smooth_pass(tree, angles, markers, visible, pidx, smoothness, polish_iterations)
@@ -368,14 +374,14 @@ def _fill_from_neighbours(angles: torch.Tensor) -> torch.Tensor:
 
 
 def _residual_floor(markers: torch.Tensor, visible: torch.Tensor) -> float:
-    """RMS residuals below this never trigger a restart: 2% of the markers' typical spread
+    """RMS residuals below this never trigger a restart: 4% of the markers' typical spread
     about their centroid (so the rule does not depend on the data's unit)."""
     w = visible.to(markers.dtype).unsqueeze(-1)
     y = torch.where(visible.unsqueeze(-1), markers, torch.zeros_like(markers))
     centroid = (y * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp_min(1)
     spread = torch.sqrt((((y - centroid) * w) ** 2).sum((1, 2)) / visible.sum(1).clamp_min(1))
     spread = spread[visible.sum(1) >= 2]
-    return 0.02 * float(spread.median()) if len(spread) else 0.0
+    return 0.04 * float(spread.median()) if len(spread) else 0.0
 
 
 def _frame_rms(tree, angles, markers, visible, pidx) -> torch.Tensor:

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import torch
 
+from torch_gpdm.files import atomic_write
+
 from .dh import DHJoint, KinematicTree, Link, Segment
 from .transforms import (
     dh_modified,
@@ -417,11 +419,7 @@ def _to_toml(data: dict) -> str:
 
 
 def _write_text(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda stream: stream.write(text), binary=False)
 
 
 def save_skeleton(tree: KinematicTree, path, *, angle_unit: str = "deg") -> Path:

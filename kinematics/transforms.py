@@ -115,6 +115,19 @@ def matrix_to_rpy(rotation: torch.Tensor) -> torch.Tensor:
     return torch.stack([roll, pitch, yaw], dim=-1)
 
 
+def _broadcast_shapes(a: tuple[int, ...], b: tuple[int, ...]) -> tuple[int, ...]:
+    """Numpy broadcasting of two shapes, in plain Python: ``torch.broadcast_shapes`` imports
+    sympy on first use, which costs seconds of start-up."""
+    n = max(len(a), len(b))
+    a, b = (1,) * (n - len(a)) + a, (1,) * (n - len(b)) + b
+    out = []
+    for x, y in zip(a, b):
+        if x != y and 1 not in (x, y):
+            raise ValueError(f"shapes {a} and {b} do not broadcast")
+        out.append(max(x, y) if 1 in (x, y) else x)
+    return tuple(out)
+
+
 def make_transform(rotation: torch.Tensor | None = None, trans: torch.Tensor | None = None) -> torch.Tensor:
     """Homogeneous ``(..., 4, 4)`` from a rotation ``(..., 3, 3)`` and/or a translation ``(..., 3)``."""
     if rotation is None and trans is None:
@@ -124,8 +137,7 @@ def make_transform(rotation: torch.Tensor | None = None, trans: torch.Tensor | N
         rotation = torch.eye(3, dtype=like.dtype, device=like.device).expand(*trans.shape[:-1], 3, 3)
     if trans is None:
         trans = torch.zeros(rotation.shape[:-2] + (3,), dtype=like.dtype, device=like.device)
-    # (torch.broadcast_shapes would import sympy on first use: a second of start-up)
-    batch = (torch.empty(rotation.shape[:-2], device="meta") + torch.empty(trans.shape[:-1], device="meta")).shape
+    batch = _broadcast_shapes(tuple(rotation.shape[:-2]), tuple(trans.shape[:-1]))
     top = torch.cat([rotation.expand(*batch, 3, 3), trans.expand(*batch, 3).unsqueeze(-1)], dim=-1)
     bottom = torch.zeros(*batch, 1, 4, dtype=like.dtype, device=like.device)
     bottom[..., 0, 3] = 1.0

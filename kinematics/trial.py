@@ -88,7 +88,9 @@ def fit_trial(tree: KinematicTree, trajectory: MarkerTrajectory, *, markers: Seq
     fit = first
     if calibration == "constants":
         refined, history = refine_constants(tree, first.angles, positions, points, wing_constants(tree))
-        fit = fit_joint_angles(tree, positions, points, smoothness=smoothness, start=refined, **options)
+        # the first fit was repaired already: a polish from the calibrated angles is enough
+        fit = fit_joint_angles(tree, positions, points, smoothness=smoothness, start=refined, repair=False,
+                               **options)
     seconds = time.perf_counter() - started
     log.info("%s: fitted %d frames in %.2f s", trajectory.source, fit.angles.shape[0], seconds)
     return TrialFit(fit, tree, lengths, calibration, history, seconds)
