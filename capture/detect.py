@@ -9,7 +9,8 @@ For every frame:
 3. connected components of ``R > T``; those smaller than ``min_area`` pixels are removed;
 4. sub-pixel centroids, weighted by the background-subtracted intensity; a component with several
    LoG peaks and a dip in intensity between them (two markers whose blobs touch) is split between
-   its peaks; the parts, and unsplit blobs too elongated for one round marker, are flagged ``merged``.
+   its peaks (only blobs elongated or over twice the frame's median area are searched); the parts,
+   and unsplit blobs too elongated for one round marker, are flagged ``merged``.
 
 ``MarkerDetector.detect`` returns ``Blobs``; ``DetectionTable`` holds them per frame and camera.
 A 720 x 1280 frame with 40 markers takes 4-7 ms on one core of a shared (contended) 2-core machine,
@@ -187,7 +188,7 @@ class MarkerDetector:
             return Blobs.empty(T)
         mask = cv2.threshold(resp, int(np.floor(T)), 255, cv2.THRESH_BINARY)[1]
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        xy, area, peak, merged = [], [], [], []
+        components = []
         for contour in contours:
             x0, y0, w, h = cv2.boundingRect(contour)
             if w * h < self.min_area:
@@ -199,19 +200,26 @@ class MarkerDetector:
             a = cv2.countNonZero(own)
             if a < self.min_area or (self.max_area is not None and a > self.max_area):
                 continue
-            r = resp[y0:y0 + h, x0:x0 + w] * own
             patch = diff[y0:y0 + h, x0:x0 + w]
             weights = (patch * own).astype(np.float32)
+            m = cv2.moments(weights)
+            if m["m00"] > 0:
+                components.append((x0, y0, w, h, own, a, patch, weights, m))
+        # only blobs that look like more than one marker are searched for several peaks: elongated
+        # ones (two markers) and large ones (three or more in a cluster can be round)
+        typical_area = float(np.median([c[5] for c in components])) if components else 0.0
+        xy, area, peak, merged = [], [], [], []
+        for x0, y0, w, h, own, a, patch, weights, m in components:
+            r = resp[y0:y0 + h, x0:x0 + w] * own
+            elongation = _elongation(m)
+            suspect = elongation > self.max_elongation or a > 2 * typical_area
             # the saddle test looks at the whole patch: a large marker's inside is not in the mask
-            peaks = self._peaks(r, T, patch) if self.split_merged and a >= 2 * self.min_area else None
+            peaks = self._peaks(r, T, patch) if self.split_merged and suspect and a >= 2 * self.min_area else None
             if peaks is None or len(peaks) < 2:
-                m = cv2.moments(weights)
-                if m["m00"] <= 0:
-                    continue
                 xy.append((x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]))
                 area.append(a)
                 peak.append(float(r.max()))
-                merged.append(_elongation(m) > self.max_elongation)
+                merged.append(elongation > self.max_elongation)
                 continue
             # split the component between its peaks (nearest peak wins)
             yy, xx = np.nonzero(own)

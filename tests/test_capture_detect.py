@@ -117,6 +117,19 @@ def test_touching_markers_are_split_and_flagged():
     assert len(apart) == 2 and not apart.merged.any()
 
 
+def test_a_round_cluster_of_three_touching_markers_is_split():
+    rng = np.random.default_rng(6)
+    background = np.full((120, 200), 40.0)
+    cluster = np.array([(60.0, 60.0), (66.5, 60.0), (63.25, 65.6)])  # a triangle: the blob is round
+    singles = [(20.0, 20.0), (150.0, 30.0), (170.0, 100.0), (30.0, 100.0)]
+    blobs = MarkerDetector(background=background.astype(np.uint8)).detect(
+        render(background, list(cluster) + singles, rng, noise=1.5))
+    assert len(blobs) == 7
+    errors, owners = nearest_errors(blobs.xy, cluster)
+    assert len(set(owners)) == 3 and errors.max() < 0.5 and blobs.merged[owners].all()
+    assert nearest_errors(blobs.xy, singles)[0].max() < 0.15
+
+
 def test_a_marker_larger_than_sigma_is_not_split():
     background = np.full((120, 160), 40, np.uint8)
     frame = background.copy()
