@@ -1,0 +1,44 @@
+"""Right-wing joint-angle fits of the real Cynopterus trials (AEML data, cm): per trial the
+frames, seconds and median / 95th-percentile marker residuals (targets 0.3 / 0.8 cm), and the
+500-frame fit time (target <= 10 s on a 2-core machine), through the same ``fit_trial`` as the
+``torch-gpdm kinematics fit`` command (median lengths, bundle-adjusted twists and offsets)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from _common import SHARED_DATA, emit, require
+from kinematics.markers import read_marker_csv
+from kinematics.skeletons import bat_wing
+from kinematics.trial import fit_trial
+
+DATA = SHARED_DATA / "bat_brown_aeml_kinematics"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--trials", nargs="+", default=["01", "02", "03", "04", "05", "06"])
+    parser.add_argument("--calibration", default="constants", choices=("none", "lengths", "constants"))
+    parser.add_argument("--frames", type=int, default=500, help="length of the timed fit (from trial 05)")
+    args = parser.parse_args()
+    require(DATA)
+    for trial in args.trials:
+        trajectory = read_marker_csv(require(DATA / f"BatData_Riskin_Cynopterus_{trial}.csv"))
+        started = time.perf_counter()
+        report = fit_trial(bat_wing("R"), trajectory, calibration=args.calibration).report()
+        emit("kinematics_fit_right_wing", trial=f"Cynopterus_{trial}", frames=report["frames"],
+             frames_fitted=report["frames_fitted"], markers=len(report["markers_used"]),
+             median_residual_cm=report["median_residual"], p95_residual_cm=report["p95_residual"],
+             max_residual_cm=report["max_residual"], seconds=time.perf_counter() - started,
+             calibration=args.calibration, target_median_cm=0.3, target_p95_cm=0.8)
+    trajectory = read_marker_csv(require(DATA / "BatData_Riskin_Cynopterus_05.csv")).frames(0, args.frames)
+    started = time.perf_counter()
+    report = fit_trial(bat_wing("R"), trajectory, calibration=args.calibration).report()
+    emit("kinematics_fit_500_frames", trial="Cynopterus_05", frames=report["frames"],
+         seconds=time.perf_counter() - started, target_seconds=10.0, median_residual_cm=report["median_residual"],
+         p95_residual_cm=report["p95_residual"], calibration=args.calibration)
+
+
+if __name__ == "__main__":
+    main()
