@@ -9,6 +9,7 @@ import argparse
 import time
 
 from _common import SHARED_DATA, emit, require
+
 from kinematics.markers import read_marker_csv
 from kinematics.skeletons import bat_wing
 from kinematics.trial import fit_trial

@@ -7,8 +7,8 @@ from __future__ import annotations
 import argparse
 
 import torch
-
 from _common import best_of, emit
+
 from kinematics.skeletons import bat_skeleton, to_urdf
 
 
@@ -22,8 +22,8 @@ def main() -> None:
         tree = bat_skeleton(dtype=dtype)
         q = 0.5 * torch.randn(args.configurations, tree.n_joints, generator=generator, dtype=torch.float64).to(dtype)
         with torch.no_grad():
-            frames_seconds = best_of(lambda: tree.forward_kinematics(q), repeats=args.repeats)
-            points_seconds = best_of(lambda: tree.point_positions(q), repeats=args.repeats)
+            frames_seconds = best_of(lambda t=tree, x=q: t.forward_kinematics(x), repeats=args.repeats)
+            points_seconds = best_of(lambda t=tree, x=q: t.point_positions(x), repeats=args.repeats)
         record = {"configurations": args.configurations, "dtype": str(dtype).removeprefix("torch."),
                   "joints": tree.n_joints, "frames": tree.n_frames, "points": len(tree.point_names),
                   "ours_frames_seconds": frames_seconds, "ours_points_seconds": points_seconds}
@@ -36,7 +36,7 @@ def main() -> None:
             order = [tree.joint_index(name) for name in chain.get_joint_parameter_names()]
             q_pk = q[:, order].contiguous()
             with torch.no_grad():
-                pk_seconds = best_of(lambda: chain.forward_kinematics(q_pk), repeats=args.repeats)
+                pk_seconds = best_of(lambda c=chain, x=q_pk: c.forward_kinematics(x), repeats=args.repeats)
             record.update(pytorch_kinematics_seconds=pk_seconds, speedup=pk_seconds / points_seconds)
         emit("kinematics_fk_bat_tree", **record)
 

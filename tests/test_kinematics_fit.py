@@ -175,3 +175,32 @@ def test_real_cynopterus_right_wing_reaches_the_accuracy_targets(shared_file):
     assert report["segment_lengths"]["radius_R"]["measured"]
     # forearm length: PROVENANCE.md gives a 6.3 cm median over the 9 Cynopterus trials
     assert abs(report["segment_lengths"]["radius_R"]["length"] - 6.3) < 0.3
+
+
+def test_smoothness_pass_damps_jitter_from_marker_noise():
+    tree = bat_wing("R")
+    q_true = smooth_wing_motion(tree, 40, seed=6)
+    markers, points = wing_markers(tree, q_true)
+    noisy = markers + 0.05 * torch.randn(markers.shape, dtype=torch.float64,
+                                          generator=torch.Generator().manual_seed(7))
+
+    def roughness(angles):  # mean squared second difference of the arm joints (well determined)
+        return float((angles[2:, 3:8] - 2 * angles[1:-1, 3:8] + angles[:-2, 3:8]).pow(2).mean())
+
+    plain = fit_joint_angles(tree, noisy, points)
+    smooth = fit_joint_angles(tree, noisy, points, smoothness=50.0, polish_iterations=20)
+    assert roughness(smooth.angles) < 0.5 * roughness(plain.angles)
+    # ... at little cost in fit: markers stay within noise of the model
+    assert smooth.summary()["median_residual"] < 0.1
+
+
+def test_joint_trajectories_feed_a_gpdm():
+    from torch_gpdm import GPDM
+
+    tree = bat_wing("R")
+    markers, points = wing_markers(tree, smooth_wing_motion(tree, 30, seed=8))
+    markers[15] = float("nan")
+    runs = fit_joint_angles(tree, markers, points).sequences()
+    assert [r.shape for r in runs] == [(15, tree.n_joints), (14, tree.n_joints)]
+    model = GPDM(runs, 3, order=1)
+    assert torch.isfinite(model.neg_log_posterior())
