@@ -1,0 +1,48 @@
+"""Fit the built-in bat's right wing to a real Cynopterus marker recording, then learn a GPDM
+of the joint angles and map its mean trajectory back to predicted markers.
+
+Needs ../shared/data/bat_brown_aeml_kinematics beside the checkout. With CI set it fits 120
+frames and trains briefly (the same code paths as the full run).
+"""
+
+import os
+import sys
+from pathlib import Path
+
+import torch
+
+from kinematics.markers import read_marker_csv
+from kinematics.skeletons import bat_wing
+from kinematics.trial import fit_trial
+from torch_gpdm import GPDM
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bat_brown_aeml_kinematics"
+
+
+def main() -> None:
+    path = DATA / "BatData_Riskin_Cynopterus_05.csv"
+    if not path.is_file():
+        sys.exit(f"marker data not found: {path}")
+    quick = bool(os.environ.get("CI"))
+    trajectory = read_marker_csv(path).frames(0, 120 if quick else None)
+    result = fit_trial(bat_wing("R"), trajectory)  # median lengths, then twists and offsets on the whole trial
+    report = result.report()
+    print(f"{report['frames']} frames, {len(report['markers_used'])} markers: median residual "
+          f"{report['median_residual']:.3f} cm, p95 {report['p95_residual']:.3f} cm, {report['seconds']:.1f} s")
+
+    # joint angles -> GPDM (observed joints only: digit 4 is seen by its tip alone in this trial)
+    tree, fit = result.tree, result.fit
+    keep = [j for j, name in enumerate(fit.joint_names) if name not in fit.unobserved_joints]
+    runs = [run[:, keep] for run in fit.sequences(min_length=20)]
+    model, _ = GPDM(runs, latent_dim=3, order=1).fit(rounds=2 if quick else 20)
+
+    # the model's mean joint trajectory -> predicted markers (what a tracker compares with images)
+    predicted, _ = model.project(model.mean_trajectory(50))
+    angles = fit.angles[0].expand(50, -1).clone()
+    angles[:, keep] = predicted.detach()
+    markers = tree.point_positions(angles, fit.point_names)
+    print(f"predicted markers {tuple(markers.shape)}; first wrist position {markers[0, 2].tolist()}")
+
+
+if __name__ == "__main__":
+    main()
