@@ -10,7 +10,9 @@ the 3-D points that explain them:
    reproject worse than ``reprojection_px`` are dropped (worst first);
 3. candidates are accepted greedily, most views first, then smallest error; a detection already
    taken is not used again, so a blob that holds two touching markers (a merged blob) serves the
-   first point and the second point is triangulated from its remaining views, if it has two;
+   first point and the second point is triangulated from its remaining views, if it has two. With
+   the detector's ``merged`` flags, a flagged blob (its centroid lies between the markers) is left
+   out of any point that has ``min_views`` other views, and so stays free for one that needs it;
 4. if detections that some candidate explains are left over, the greedy pass is rerun with each
    leading candidate forced first, and the selection explaining the most detections (then with the
    smallest total error) wins.
@@ -178,12 +180,18 @@ def _as_pixels(detections, n_cameras: int) -> list[np.ndarray]:
 _MAX_RESTARTS = 24
 
 
-def _greedy(ranked, solver: _Solver, min_views: int, reprojection_px: float):
-    """Accept candidates in order; a detection already taken is not used again."""
+def _greedy(ranked, solver: _Solver, min_views: int, reprojection_px: float, merged=None):
+    """Accept candidates in order; a detection already taken is not used again. A detection flagged
+    merged (its centroid lies between touching markers) is left out of a point that has
+    ``min_views`` other views, and then stays free for a point that needs it."""
     taken: set[tuple[int, int]] = set()
     accepted = []
     for views, X, errors in ranked:
         free = {c: k for c, k in views.items() if (c, k) not in taken}
+        if merged is not None:
+            clean = {c: k for c, k in free.items() if not merged[c][k]}
+            if min_views <= len(clean) < len(free):
+                free = clean
         if len(free) < min_views:
             continue
         if len(free) < len(views):
@@ -199,13 +207,16 @@ def _total_error(accepted) -> float:
     return float(sum(sum(errors.values()) for _, _, errors, _ in accepted))
 
 
-def match_frame(rig: CameraRig, detections, *, epipolar_px: float = 3.0, reprojection_px: float = 3.0,
+def match_frame(rig: CameraRig, detections, *, merged=None, epipolar_px: float = 3.0, reprojection_px: float = 3.0,
                 min_views: int = 2, ambiguity_ratio: float = 1.5) -> FrameMatches:
     """Match one frame's detections across the cameras of ``rig``.
 
     Args:
         rig: the ``C`` calibrated cameras.
         detections: ``C`` arrays ``(n_c, 2)`` of distorted pixels (``n_c`` may be 0), in rig order.
+        merged: optional ``C`` arrays ``(n_c,)``: the detector's flag for blobs that hold (or were
+            split from) touching markers; such a detection may serve two points and is left out
+            of a point that has ``min_views`` other views.
         epipolar_px: largest symmetric epipolar distance of a candidate pair (px).
         reprojection_px: largest reprojection error of a view a point keeps (px).
         min_views: fewest views a point needs (>= 2).
@@ -241,8 +252,15 @@ def match_frame(rig: CameraRig, detections, *, epipolar_px: float = 3.0, reproje
                     items = sorted(views.items())
                     covered.update((p, q) for m, p in enumerate(items) for q in items[m + 1:])
     ranked = sorted(candidates.values(), key=lambda v: (-len(v[0]), float(np.mean(list(v[2].values())))))
-    accepted, taken = _greedy(ranked, solver, min_views, reprojection_px)
+    if merged is not None:
+        merged = [np.asarray(m, dtype=bool).reshape(-1) for m in merged]
+        if [len(m) for m in merged] != [len(p) for p in pixels]:
+            raise ValueError(f"merged flags {[len(m) for m in merged]} do not match the detections "
+                             f"{[len(p) for p in pixels]}")
+    accepted, taken = _greedy(ranked, solver, min_views, reprojection_px, merged)
     explainable = set().union(*(v[0].items() for v in ranked)) if ranked else set()
+    if merged is not None:
+        explainable = {(c, k) for c, k in explainable if not merged[c][k]}
     if explainable - taken:
         # Some detections that a candidate explains were left over: an early wrong pick (two merged
         # views and two opposite cameras fit a wrong pairing too) can block two right ones. Try
@@ -250,7 +268,7 @@ def match_frame(rig: CameraRig, detections, *, epipolar_px: float = 3.0, reproje
         best = (len(taken), -_total_error(accepted))
         for first in ranked[1:_MAX_RESTARTS]:
             trial, trial_taken = _greedy([first] + [v for v in ranked if v is not first], solver, min_views,
-                                         reprojection_px)
+                                         reprojection_px, merged)
             score = (len(trial_taken), -_total_error(trial))
             if score > best:
                 best, accepted, taken = score, trial, trial_taken

@@ -124,7 +124,8 @@ def reconstruct_markers(rig: CameraRig, detections, *, frames=None, epipolar_px:
     matches = []
     n_ambiguous = 0
     for frame in _progress(frames, progress, len(frames), "matching"):
-        found = match_frame(rig, [detections.points(frame, cam) for cam in rig.names], epipolar_px=epipolar_px,
+        found = match_frame(rig, [detections.points(frame, cam) for cam in rig.names],
+                            merged=[detections.merged(frame, cam) for cam in rig.names], epipolar_px=epipolar_px,
                             reprojection_px=reprojection_px, min_views=min_views)
         n_ambiguous += int(found.ambiguous.sum())
         matches.append(found)

@@ -6,6 +6,8 @@ staying apart in 3-D; ``render_frame`` draws white markers (discs with a Gaussia
 shrinking with depth) on a dark textured background; ``write_session`` writes one lossless video
 per camera (FFV1 in Matroska: decoded frames equal the rendered ones bit for bit), a session
 manifest and the rig's calibration TOML, so that the whole pipeline can run on it.
+``render_board`` / ``write_board_session`` do the same for a ChArUco board in known poses, for
+calibration from scratch.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import numpy as np
 from .cameras import Camera, CameraRig
 from .io import write_toml
 
-__all__ = ["flapping_markers", "look_at", "merged_pairs", "render_frame", "ring_rig", "write_session"]
+__all__ = ["flapping_markers", "look_at", "merged_pairs", "render_board", "render_frame", "ring_rig",
+           "write_board_session", "write_session"]
 
 
 def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
@@ -125,6 +128,42 @@ def render_frame(camera: Camera, points, *, marker_radius: float = 0.008, backgr
         level = 230.0 * np.exp(-0.5 * (np.maximum(dist - 0.5 * r, 0.0) / (0.5 * r + 0.5)) ** 2)
         np.maximum(image[y0:y1, x0:x1], level, out=image[y0:y1, x0:x1])
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
+def render_board(board, camera: Camera, rotation, translation, *, pixels_per_square: int = 120) -> np.ndarray:
+    """A uint8 gray view by ``camera`` (distortion ignored) of ``board`` (a ``boards.CharucoBoard``)
+    posed board -> world ``X = rotation @ X_board + translation``, on white: the board's drawing
+    warped by the exact plane-to-image homography ``K [r1 r2 t]``."""
+    margin = pixels_per_square // 2
+    drawing = board.image(pixels_per_square, margin)
+    R = camera.rotation @ np.asarray(rotation, dtype=np.float64)
+    t = camera.rotation @ np.asarray(translation, dtype=np.float64) + camera.translation
+    metres = board.square / pixels_per_square
+    to_board = np.array([[metres, 0, -margin * metres], [0, metres, -margin * metres], [0, 0, 1]])
+    H = camera.matrix @ np.column_stack([R[:, 0], R[:, 1], t]) @ to_board
+    return cv2.warpPerspective(drawing, H, camera.size, flags=cv2.INTER_AREA, borderValue=255)
+
+
+def write_board_session(folder, rig: CameraRig, board, poses, *, fps: float = 30.0, codec: str = "FFV1") -> Path:
+    """Videos of ``board`` in the ``poses`` ``[(R, t), ...]`` (one frame each) seen by every camera of
+    ``rig``, a board file and a manifest with no calibration; returns the manifest's path."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    cameras = []
+    for camera in rig:
+        path = folder / f"{camera.name}.mkv"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), fps, camera.size, isColor=False)
+        if not writer.isOpened():
+            raise RuntimeError(f"this OpenCV build cannot write {codec} video to {path}")
+        for R, t in poses:
+            writer.write(render_board(board, camera, R, t))
+        writer.release()
+        cameras.append({"name": camera.name, "files": [path.name], "mirror": False})
+    write_toml(folder / "board.toml", {"type": "charuco", "columns": board.columns, "rows": board.rows,
+                                       "square": board.square, "marker": board.marker,
+                                       "dictionary": board.dictionary})
+    manifest = {"name": folder.name, "fps": float(fps), "board": "board.toml", "cameras": cameras}
+    return write_toml(folder / "session.toml", manifest)
 
 
 def write_session(folder, rig: CameraRig, points, *, fps: float = 120.0, marker_radius: float = 0.008,

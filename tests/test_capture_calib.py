@@ -55,14 +55,14 @@ def scene(board):
     rng = np.random.default_rng(7)
     poses = []
     for _ in range(8):
-        # the board upright facing -y, tilted a little, moved about
-        tilt = rodrigues(rng.normal(0, 0.25, 3)) @ rodrigues(np.array([np.pi / 2, 0, 0]))
+        # the board upright, its printed side towards the cameras (board z away from them), tilted, moved
+        tilt = rodrigues(rng.normal(0, 0.25, 3)) @ rodrigues(np.array([-np.pi / 2, 0, 0]))
         poses.append((tilt, rng.uniform([-0.05, -0.05, 0.0], [0.1, 0.1, 0.15])))
     detections = BoardDetections({c.name: {} for c in rig})
     truth = {}
     for f, (R, t) in enumerate(poses):
         for camera in rig:
-            ids, xy = board.detect(_render(board, drawing, camera, R, t))
+            ids, xy = board.detect(_render(board, drawing, camera, R, t), mirror=False)
             detections.add(camera.name, f, ids, xy)
             truth[camera.name, f] = _truth_corners(board, camera, R, t)
     return rig, poses, detections, truth

@@ -151,3 +151,20 @@ def test_bad_label_files_are_named(tmp_path, rig):
         read_labels(bad, rig.names)
     with pytest.raises(FileNotFoundError, match="nope.csv"):
         read_labels(tmp_path / "nope.csv", rig.names)
+
+
+def test_flagged_merged_blob_is_left_out_when_other_views_suffice(rig):
+    truth = np.array([[0.05, 0.02, 0.1], [0.05, 0.02, 0.1 + 0.004], [-0.1, 0.1, 0.0]])
+    views = [c.project(truth) for c in rig]
+    # camera 0 sees markers 0 and 1 as one blob whose centroid lies between them (~1 px from each)
+    views[0] = np.vstack([views[0][:2].mean(axis=0), views[0][2]])
+    flags = [np.array([True, False])] + [np.zeros(3, bool)] * 3
+    plain = match_frame(rig, views)
+    flagged = match_frame(rig, views, merged=flags)
+    plain_errors, _ = _nearest_errors(plain.points, truth)
+    flagged_errors, which = _nearest_errors(flagged.points, truth)
+    assert plain_errors[:2].max() > 2e-4  # the blob's centroid pulls a point off
+    assert flagged_errors.max() < 1e-6
+    assert (flagged.views[0, which[:2]] == -1).all()
+    with pytest.raises(ValueError, match="merged flags"):
+        match_frame(rig, views, merged=[np.zeros(1, bool)] * 4)

@@ -54,15 +54,23 @@ def cmd_calibrate(args) -> int:
 
 
 def _detections(args, session):
-    from capture.detect import DetectionTable, MarkerDetector
+    import numpy as np
+
+    from capture.detect import DetectionTable, MarkerDetector, median_background
 
     path = args.detections if args.detections is not None else session.root / "detections.csv"
     if path.is_file():
         return DetectionTable.load_csv(path)
     if args.detections is not None:
         raise FileNotFoundError(f"no such detection table: {path}")
-    log.info("no detections.csv in %s: detecting markers now", session.root)
-    detector = MarkerDetector(sigma=args.sigma)
+    log.info("no detections.csv in %s: detecting markers now (as 'capture detect' does)", session.root)
+    detectors = {}
+    for spec in session.cameras:
+        source = session.sources[spec.name]
+        # the median of frames spread over the video: the static scene without the moving markers
+        picks = np.unique(np.linspace(0, len(source) - 1, min(25, len(source))).round().astype(int))
+        detectors[spec.name] = MarkerDetector(sigma=args.sigma, background=median_background(
+            source.read(int(k)) for k in picks))
     table = DetectionTable(session.names)
     iterator = session.frame_sets()
     if args.progress:
@@ -71,7 +79,7 @@ def _detections(args, session):
         iterator = tqdm(iterator, total=len(session), desc="detecting", unit="frame set")
     for index, images in iterator:
         for name, image in images.items():
-            table.add(name, index, detector.detect(image))
+            table.add(name, index, detectors[name].detect(image))
     return table
 
 
