@@ -9,8 +9,6 @@ import os
 import sys
 from pathlib import Path
 
-import torch
-
 from kinematics.markers import read_marker_csv
 from kinematics.skeletons import bat_wing
 from kinematics.trial import fit_trial

@@ -9,8 +9,10 @@ stay where they started instead of drifting.
 
 The trial is swept in blocks of consecutive frames: every frame of a block starts from the last
 solution of the block before it (warm start; ``block=1`` starts each frame from the previous
-one). The first frame, and the first frame after a long gap, start from the best of several
-batched random restarts. Frames with fewer than ``min_markers`` markers are reported and
+one). The first frame, the first frame after a long gap, and a block whose residual jumps
+start from the best of several batched random restarts; afterwards, all frames whose residual
+is still far above the trial's median are refitted from random starts and from their
+neighbours' solutions in one batch. Frames with fewer than ``min_markers`` markers are reported and
 skipped (their joint angles are NaN), never fitted to garbage. An optional final pass refines
 all frames together with a temporal smoothness term ``w |q_t - (q_{t-1} + q_{t+1}) / 2|^2``
 (neighbours held at their current values, Jacobi style).

@@ -94,8 +94,10 @@ def load_marker_map(path) -> dict[str, str]:
     path = _existing(path)
     text = path.read_text()
     if path.suffix.lower() == ".toml":
-        import tomllib
-
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # Python 3.10
+            raise ValueError(f"{path}: reading TOML needs Python >= 3.11; give the marker map as JSON") from None
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as error:

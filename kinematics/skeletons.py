@@ -7,7 +7,7 @@ for each wing the humerus (shoulder, 3 DOF), radius (elbow, 1), hand (wrist, 1),
 digits 3, 4, 5 (2 DOF each: spread in the hand plane and flexion out of it) and two phalanges per
 digit (1 DOF each); legs (hip 3 DOF, knee 1) are optional. Lengths default to the medians of the
 nine Cynopterus trials of the AEML data (cm) and are usually re-estimated from the recording
-being fitted (:func:`kinematics.markers.calibrate_lengths`).
+being fitted (:func:`kinematics.calibration.calibrate_lengths`).
 
 Anatomical frame of the thorax: x cranial (forward), y to the left, z dorsal (up). The frames of
 the shoulders put the singular direction of the 3-DOF ball joint along the body's lateral axis,
