@@ -112,6 +112,14 @@ class JointFit:
                 for f, row in zip(self.frame_index, angles))
         return write_csv(path, ["frame"] + list(self.joint_names), rows)
 
+    def write_residuals_csv(self, path):
+        """Write ``frame, <marker>...`` rows of marker residuals (data units) atomically; empty
+        cells where a marker was missing or the frame skipped."""
+        res = self.residuals.detach().cpu().numpy().astype(np.float64)
+        rows = ([int(f)] + ["" if not math.isfinite(v) else repr(float(v)) for v in row]
+                for f, row in zip(self.frame_index, res))
+        return write_csv(path, ["frame"] + list(self.marker_names), rows)
+
     def sequences(self, min_length: int = 2) -> list[torch.Tensor]:
         """The fitted frames as NaN-free runs ``(T_i, J)``: ready for ``torch_gpdm.GPDM``."""
         ok = self.fitted.cpu().numpy()

@@ -127,8 +127,10 @@ def _synthetic_recording(tmp_path, frames=24):
 def test_cli_fit_writes_joints_and_report(tmp_path):
     markers, names = _synthetic_recording(tmp_path)
     out, report, skeleton = tmp_path / "joints.csv", tmp_path / "fit.json", tmp_path / "wing.toml"
+    residuals = tmp_path / "residuals.csv"
     code = main(["kinematics", "fit", str(markers), "--skeleton", "bat-wing-R", "--out", str(out), "--report",
-                 str(report), "--calibration", "lengths", "--save-skeleton", str(skeleton)])
+                 str(report), "--calibration", "lengths", "--save-skeleton", str(skeleton),
+                 "--residuals", str(residuals)])
     assert code == 0
     data = json.loads(report.read_text())
     for key in ("frames", "markers_used", "median_residual", "p95_residual", "seconds"):
@@ -139,6 +141,11 @@ def test_cli_fit_writes_joints_and_report(tmp_path):
     lines = out.read_text().splitlines()
     assert len(lines) == 25 and lines[0].startswith("frame,shoulder_R_x")
     assert load_skeleton(skeleton).joint_names == bat_wing("R").joint_names
+    rows = residuals.read_text().splitlines()
+    assert rows[0] == "frame," + ",".join(names)
+    assert rows[6].split(",")[3] == ""  # the wrist missing in frame 5
+    assert rows[10].split(",")[1:] == [""] * len(names)  # the skipped frame
+    assert max(float(v) for row in rows[1:] for v in row.split(",")[1:] if v) < 1e-6
 
 
 def test_cli_errors_are_named_and_write_nothing(tmp_path, capsys):

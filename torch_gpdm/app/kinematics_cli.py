@@ -60,6 +60,9 @@ def cmd_fit(args) -> int:
     revolute = [bool(result.tree.is_revolute[result.tree.frame_index(j)]) for j in result.tree.joint_names]
     result.fit.write_csv(args.out, degrees=args.degrees, revolute=revolute)
     report["angle_unit"] = "deg" if args.degrees else "rad"
+    if args.residuals:
+        result.fit.write_residuals_csv(args.residuals)
+        report["residuals_csv"] = str(args.residuals)
     if args.save_skeleton:
         save_skeleton(result.tree, args.save_skeleton)
         report["skeleton_file"] = str(args.save_skeleton)
@@ -95,6 +98,7 @@ def register(commands) -> None:
                      "or a .toml/.json/.csv skeleton file (default bat)")
     fit.add_argument("--out", type=Path, required=True, help="joint-angle CSV to write")
     fit.add_argument("--report", type=Path, help="JSON report to write (frames, markers_used, residuals, seconds)")
+    fit.add_argument("--residuals", type=Path, help="CSV of per-frame, per-marker residuals to write")
     fit.add_argument("--markers", nargs="+", help="markers to use (default: all that map to the skeleton)")
     fit.add_argument("--mapping", type=Path, help="JSON/TOML marker -> skeleton point map (default: AEML bat names)")
     fit.add_argument("--calibration", choices=("none", "lengths", "constants"), default="constants",
