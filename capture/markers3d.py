@@ -6,8 +6,8 @@ Two routes:
   marker by marker (``triangulate`` with outlier rejection);
 * ``reconstruct_markers``: unlabelled detections (a ``detect.DetectionTable``) are matched across
   views frame by frame (``correspond.match_frame``), then linked over time (``tracks.link_tracks``)
-  into tracks named ``marker01``, ``marker02``, ...; the points of each track are re-triangulated
-  from the views matched to it.
+  into tracks named ``marker01``, ``marker02``, ...; each track is triangulated again from the
+  detections matched to it, after the session's sub-frame delays are applied to them.
 
 Both return ``MarkerTrajectories`` (NaN where a marker is missing) and a JSON-ready report.
 """
@@ -104,8 +104,10 @@ def triangulate_labels(rig: CameraRig, labels, *, threshold: float | None = 10.0
 def reconstruct_markers(rig: CameraRig, detections, *, frames=None, epipolar_px: float = 3.0,
                         reprojection_px: float = 3.0, min_views: int = 2, max_step: float | None = None,
                         max_gap: int = 2, min_length: int = 3, names: list[str] | None = None,
-                        frame_rate: float | None = None, progress: bool = False) -> tuple[MarkerTrajectories, dict]:
-    """Match unlabelled detections across views, link them over time and name the tracks.
+                        frame_rate: float | None = None, subframes=None,
+                        progress: bool = False) -> tuple[MarkerTrajectories, dict]:
+    """Match unlabelled detections across views, link them over time, name the tracks, and
+    triangulate each track from the detections matched to it.
 
     Args:
         rig: the calibrated cameras; every one must appear in ``detections`` (possibly empty).
@@ -116,15 +118,19 @@ def reconstruct_markers(rig: CameraRig, detections, *, frames=None, epipolar_px:
             95th percentile of the points' nearest-neighbour distances to the next frame.
         max_gap, min_length: passed to ``link_tracks``.
         names: names for the tracks in order of appearance (default ``marker01`` ...).
+        subframes: optional ``{camera: fractional delay}`` (the session's ``subframe``); once the
+            tracks are known, each camera's 2-D track is resampled by it (``session.shift_tracks``)
+            before the final triangulation.
     """
     missing = [n for n in rig.names if n not in detections.cameras]
     if missing:
         raise ValueError(f"the detection table has no camera(s) {missing}; it has {detections.cameras}")
     frames = list(detections.frames if frames is None else frames)
-    matches = []
+    matches, observed = [], []
     n_ambiguous = 0
     for frame in _progress(frames, progress, len(frames), "matching"):
-        found = match_frame(rig, [detections.points(frame, cam) for cam in rig.names],
+        observed.append([detections.points(frame, cam) for cam in rig.names])
+        found = match_frame(rig, observed[-1],
                             merged=[detections.merged(frame, cam) for cam in rig.names], epipolar_px=epipolar_px,
                             reprojection_px=reprojection_px, min_views=min_views)
         n_ambiguous += int(found.ambiguous.sum())
@@ -140,16 +146,23 @@ def reconstruct_markers(rig: CameraRig, detections, *, frames=None, epipolar_px:
         raise ValueError(f"{K} tracks found but only {len(names)} names given")
     names = list(names[:K])
     C = len(rig)
-    errors = np.full((T, K, C), np.nan)
+    pixels = np.full((C, T, K, 2), np.nan)  # each track's matched detections
     ambiguous = np.zeros((T, K), dtype=bool)
     for t, found in enumerate(matches):
-        for k in range(K):
-            if not np.isfinite(tracks[t, k]).all():
-                continue
+        for k in np.flatnonzero(np.isfinite(tracks[t]).all(axis=1)):
             p = int(np.argmin(np.linalg.norm(found.points - tracks[t, k], axis=1)))
-            errors[t, k] = found.errors[:, p]
+            for c in np.flatnonzero(found.views[:, p] >= 0):
+                pixels[c, t, k] = observed[t][c][found.views[c, p]]
             ambiguous[t, k] = found.ambiguous[p]
-    out = MarkerTrajectories(names=names, points=tracks, frames=np.asarray(frames, dtype=np.int64),
+    if subframes:
+        from .session import shift_tracks
+
+        for c, cam in enumerate(rig.names):
+            if subframes.get(cam):
+                pixels[c] = shift_tracks(pixels[c], subframes[cam])
+    result = triangulate(rig, pixels, threshold=reprojection_px, min_views=min_views)
+    errors = np.moveaxis(np.where(result.used, result.errors, np.nan), 0, -1)  # (T, K, C)
+    out = MarkerTrajectories(names=names, points=result.points, frames=np.asarray(frames, dtype=np.int64),
                              frame_rate=frame_rate, errors=errors, cameras=rig.names)
     report = trajectory_report(out)
     unmatched = {cam: int(sum(len(m.unmatched.get(c, [])) for m in matches)) for c, cam in enumerate(rig.names)}

@@ -168,3 +168,29 @@ def test_flagged_merged_blob_is_left_out_when_other_views_suffice(rig):
     assert (flagged.views[0, which[:2]] == -1).all()
     with pytest.raises(ValueError, match="merged flags"):
         match_frame(rig, views, merged=[np.zeros(1, bool)] * 4)
+
+
+def test_reconstruct_applies_subframe_delays(rig):
+    from capture.detect import Blobs, DetectionTable
+    from capture.markers3d import reconstruct_markers
+
+    T = 20
+    start = np.array([[-0.1, 0.0, 0.0], [0.1, 0.05, 0.1]])
+    velocity = np.array([[0.01, 0.0, 0.005], [-0.005, 0.01, 0.0]])  # m per frame, straight lines
+    lag = {rig[2].name: 0.5}  # camera 2's frame i shows the world at time i - 0.5
+    table = DetectionTable(rig.names)
+    for i in range(T):
+        for camera in rig:
+            xy = camera.project(start + velocity * (i - lag.get(camera.name, 0.0)))
+            table.add(camera.name, i, Blobs(xy, np.full(2, 9), np.full(2, 100.0), np.zeros(2, bool)))
+    truth = start[None] + velocity[None] * np.arange(T)[:, None, None]
+    ignored, _ = reconstruct_markers(rig, table, reprojection_px=10.0, max_step=0.05)
+    aligned, _ = reconstruct_markers(rig, table, reprojection_px=10.0, max_step=0.05, subframes=lag)
+
+    def worst(result):
+        d = np.linalg.norm(result.points[:, :, None] - truth[:, None], axis=-1)  # (T, K, M)
+        return np.nanmin(d, axis=1).max()
+
+    assert worst(ignored) > 5e-4
+    # what is left is the curvature of the projection across half a frame, a few micrometres
+    assert worst(aligned) < 2e-5

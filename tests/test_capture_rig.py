@@ -90,7 +90,7 @@ def test_reconstruction_matches_the_known_paths(scene):
     all_errors = np.concatenate([e[np.isfinite(e)] for e in errors.values()])
     for m, e in errors.items():
         assert np.isfinite(e).mean() >= 0.9, f"marker {m} covered in {np.isfinite(e).mean():.0%} of frames"
-    assert np.sqrt(np.mean(all_errors ** 2)) < 0.001  # RMS below 1 mm (markers 8 mm, rig 2 m across)
+    assert np.sqrt(np.mean(all_errors ** 2)) < 0.00075  # RMS below 0.75 mm (markers 8 mm, rig 2 m across)
     assert all_errors.max() < 0.005
     assert report["reprojection_px"]["median"] < 0.5
 

@@ -106,6 +106,7 @@ def cmd_triangulate(args) -> int:
             result, report = reconstruct_markers(rig, table, epipolar_px=args.epipolar_px,
                                                  reprojection_px=args.threshold, max_step=args.max_step,
                                                  frame_rate=session.fps,
+                                                 subframes={spec.name: spec.subframe for spec in session.cameras},
                                                  progress=args.progress)
     finally:
         session.close()
