@@ -19,12 +19,13 @@ and reports per-camera rotation angles and centre distances.
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from .boards import BoardDetections, _Board
+from .boards import BoardDetections, Checkerboard, _Board
 from .cameras import (
     Camera,
     CameraRig,
@@ -197,6 +198,10 @@ def calibrate_extrinsics(rig: CameraRig, detections, board: _Board, *, reference
 
     data = detections.data if isinstance(detections, BoardDetections) else detections
     names = rig.names
+    if isinstance(board, Checkerboard):
+        warnings.warn("a checkerboard has no orientation marks: two cameras may number its corners in "
+                      "opposite orders (a 180 degree turn), which wrecks the extrinsics; use a ChArUco board "
+                      "for the rig and keep checkerboards for intrinsics", stacklevel=2)
     missing = [n for n in names if n not in data]
     if missing:
         raise CalibrationError(f"no board detections for camera(s) {missing}")
