@@ -9,7 +9,8 @@ Two quirks of real recordings are handled:
 * ``mirror``: a view in which the pattern reads mirrored (a mirrored video, or a board seen
   through its back) is detected on the horizontally flipped image and mapped back with
   ``x = W - 1 - x'``, so that the corners are in the raw image's pixels. ``"auto"`` tries the
-  flipped image when the plain one finds nothing.
+  flipped image when the plain one finds nothing. (caliscope maps back with ``x = W - x'``, so its
+  corners of a mirrored camera lie one pixel to the right of ours; either rig fits its own.)
 """
 
 from __future__ import annotations
