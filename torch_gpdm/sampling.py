@@ -14,17 +14,21 @@ from __future__ import annotations
 
 import copy
 import math
+import time
 from dataclasses import dataclass
 
 import torch
 from torch.func import functional_call
 
+from . import diagnostics
 from .constraints import LOG_LOWER, LOG_UPPER
 from .dynamics import DynamicsIndex
+from .errors import GPDMNumericalError
 from .hmc import HMCResult, HMCState, run_hmc
 from .linalg import safe_cholesky
 
 LOG_2PI = math.log(2.0 * math.pi)
+PRECONDITIONERS = ("laplace", None)
 
 
 def require_dynamics(model, what: str = "trajectory sampling") -> None:
@@ -147,6 +151,60 @@ class TrajectoryTarget:
         return value.reshape(batch)
 
 
+class LaplaceWhitening:
+    """An exact affine change of variables ``x = centre + R z`` that makes a target look like
+    N(0, I) near its mode: ``centre`` is the mode (L-BFGS from ``start``), ``R R' = H^-1`` with
+    ``H`` the Hessian of ``-log p`` there (eigenvalues floored at ``1e-8`` of the largest).
+
+    The trajectory density couples neighbouring states tightly (the one-step noise) while the
+    whole trajectory drifts freely, so its coordinates differ in scale by orders of magnitude
+    and a diagonal mass matrix cannot help; whitened, HMC takes steps ~100x larger. The
+    Jacobian is constant, so the whitened density is the same target.
+
+    Args:
+        target: ``x (C, d) -> (C,)``.
+        start: ``(d,)`` point to search for the mode from.
+        iterations: L-BFGS iterations for the mode.
+    """
+
+    def __init__(self, target, start: torch.Tensor, *, iterations: int = 200):
+        point = start.detach().clone().requires_grad_(True)
+        optimiser = torch.optim.LBFGS([point], max_iter=iterations, line_search_fn="strong_wolfe",
+                                      tolerance_grad=1e-10, tolerance_change=1e-14)
+
+        def closure():
+            optimiser.zero_grad()
+            value = -target(point.unsqueeze(0))[0]
+            value.backward()
+            return value
+
+        optimiser.step(closure)
+        centre = point.detach()
+        if not bool(torch.isfinite(target(centre.unsqueeze(0))).all()):
+            centre = start.detach().clone()  # the search failed: whiten around the start instead
+        hessian = -torch.autograd.functional.hessian(lambda v: target(v.unsqueeze(0))[0], centre)
+        if not torch.isfinite(hessian).all():
+            raise GPDMNumericalError("the Hessian of the trajectory density is not finite at its mode; "
+                                     "sample without preconditioning (precondition=None)")
+        eigenvalues, eigenvectors = torch.linalg.eigh(0.5 * (hessian + hessian.T))
+        # Not a strict mode (or round-off): a flat or negative direction gets a moderate scale.
+        eigenvalues = eigenvalues.abs().clamp_min(1e-8 * float(eigenvalues.abs().max()))
+        self.target, self.centre = target, centre
+        self.root = eigenvectors * eigenvalues.rsqrt()  # (d, d), R R' = H^-1
+        self.root_inverse = (eigenvectors * eigenvalues.sqrt()).T  # R^-1
+
+    def __call__(self, z: torch.Tensor) -> torch.Tensor:
+        return self.target(self.to_target(z))
+
+    def to_target(self, z: torch.Tensor) -> torch.Tensor:
+        """``(..., d)`` whitened -> target coordinates."""
+        return self.centre + z @ self.root.T
+
+    def from_target(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., d)`` target -> whitened coordinates."""
+        return (x - self.centre) @ self.root_inverse.T
+
+
 @dataclass
 class TrajectorySamples:
     """Sampled trajectories and their projections.
@@ -154,7 +212,8 @@ class TrajectorySamples:
     ``chains (C, n, T, q)`` draws per chain; ``latents (C*n, T, q)`` the same, chain-major;
     ``obs_mean``/``obs_var (C*n, T, D)`` their projections to observation space (data units);
     ``mean_prediction (T, q)`` the starting point; ``start (order, q)`` the fixed first states;
-    ``result`` the :class:`~torch_gpdm.hmc.HMCResult` (diagnostics, ``state`` to resume).
+    ``result`` the :class:`~torch_gpdm.hmc.HMCResult` (diagnostics, ``state`` to resume);
+    ``seconds`` the wall time of it all (preconditioning, warm-up, sampling, projection).
     """
 
     chains: torch.Tensor
@@ -163,6 +222,7 @@ class TrajectorySamples:
     mean_prediction: torch.Tensor
     start: torch.Tensor
     result: HMCResult
+    seconds: float = math.nan
 
     @property
     def latents(self) -> torch.Tensor:
@@ -179,8 +239,15 @@ class TrajectorySamples:
         return float(self.obs_mean.std(dim=0).mean()) if self.obs_mean.shape[0] > 1 else math.nan
 
     def summary(self) -> dict:
-        """The HMC diagnostics (``acceptance``, ``ess_min``, ``rhat_max``, ``seconds``, ...) and the spreads."""
-        report = self.result.summary()
+        """Diagnostics of the sampled latents (``acceptance``, ``divergences``, ``ess_min``,
+        ``rhat_max``, ``seconds``, ...; see :func:`~torch_gpdm.diagnostics.summarize`) and the spreads."""
+        chains, draws = self.chains.shape[:2]
+        result = self.result
+        report = diagnostics.summarize(self.chains.reshape(chains, draws, -1), accept_prob=result.accept_prob,
+                                       divergences=result.diverged,
+                                       seconds=self.seconds if math.isfinite(self.seconds) else result.seconds)
+        report["warmup_divergences"] = int(result.state.warmup_divergences.sum())
+        report["step_size"] = [float(v) for v in result.state.step_size]
         report.update(steps=int(self.chains.shape[2]), latent_dim=int(self.chains.shape[3]),
                       samples=int(self.latents.shape[0]), latent_spread=self.latent_spread,
                       observation_spread=self.observation_spread)
@@ -198,6 +265,7 @@ def sample_trajectories(
     thin: int = 1,
     start=None,
     init_jitter: float = 0.0,
+    precondition: str | None = "laplace",
     generator: torch.Generator | None = None,
     state: HMCState | None = None,
     progress: bool = False,
@@ -216,6 +284,9 @@ def sample_trajectories(
         start: fixed first states ``(order, q)``; default the end of the training data.
         init_jitter: sd of Gaussian noise added to the mean prediction to start each chain
             (0: all chains start exactly at the mean prediction, as the original).
+        precondition: ``"laplace"`` (default) runs HMC in coordinates whitened by the
+            density's curvature at its mode (:class:`LaplaceWhitening`; the same target, mixing
+            much faster); ``None`` moves the latents themselves, as the original code did.
         generator: source of randomness (seed it for reproducibility).
         state: a previous ``result.state`` to continue that run (same model, steps, start).
         progress: show a progress bar.
@@ -230,18 +301,29 @@ def sample_trajectories(
     if isinstance(chains, bool) or int(chains) != chains or chains < 1:
         raise ValueError(f"chains must be a positive integer, got {chains!r}")
     generator = generator if generator is not None else torch.Generator(device=model.X.device).manual_seed(0)
+    if precondition not in PRECONDITIONERS:
+        raise ValueError(f"precondition must be one of {PRECONDITIONERS}, got {precondition!r}")
     initial = target.flatten(target.mean_prediction).expand(int(chains), target.dim).clone()
     if init_jitter:
         initial = initial + init_jitter * torch.randn(initial.shape, dtype=initial.dtype, device=initial.device,
                                                       generator=generator)
+    density, to_latents = target, target.unflatten
+    begin = time.perf_counter()
+    if precondition == "laplace":
+        whitening = LaplaceWhitening(target, initial[0])
+        density, initial = whitening, whitening.from_target(initial)
+
+        def to_latents(z):
+            return target.unflatten(whitening.to_target(z))
     if state is not None and tuple(state.position.shape) != tuple(initial.shape):
         raise ValueError(f"state holds chains {tuple(state.position.shape)}, expected {tuple(initial.shape)} "
                          "(chains, T*q) for this model and steps")
-    result = run_hmc(target, initial, samples=samples, warmup=warmup, thin=thin, generator=generator, state=state,
+    result = run_hmc(density, initial, samples=samples, warmup=warmup, thin=thin, generator=generator, state=state,
                      progress=progress, n_steps=n_steps, **hmc_options)
-    draws = target.unflatten(result.samples)  # (C, n, T, q)
+    draws = to_latents(result.samples)  # (C, n, T, q)
     obs_mean, obs_var = model.project(draws.reshape(-1, steps, model.latent_dim))
-    return TrajectorySamples(draws, obs_mean, obs_var, target.mean_prediction, target.start, result)
+    seconds = time.perf_counter() - begin
+    return TrajectorySamples(draws, obs_mean, obs_var, target.mean_prediction, target.start, result, seconds)
 
 
 # ------------------------------------------------------------ hyperparameters
