@@ -139,6 +139,41 @@ def test_poses_close_to_caliscope(calibration, caliscope_rig):
     assert comparison["max_center_m"] < 0.01
 
 
+def test_triangulated_corners_agree_with_caliscopes_3d_points(data, calibration, detections):
+    """caliscope's own pairwise-triangulated corners (cameras 0-2; its pairs with camera 3 reproject
+    at ~2 px), averaged over pairs, against ours after a best similarity (Umeyama) alignment."""
+    from capture.triangulate import triangulate
+
+    theirs: dict[tuple[int, int], list] = {}
+    with open(data / "stereotriangulated_points.csv", newline="") as stream:
+        for row in csv.DictReader(stream):
+            if "3" not in (row["cam_id_A"], row["cam_id_B"]):
+                key = (int(row["sync_index"]) - FIRST_SYNC_INDEX, int(row["keypoint_id"]))
+                theirs.setdefault(key, []).append([float(row[k]) for k in ("x_pos", "y_pos", "z_pos")])
+    keys = sorted(k for k in theirs if k[0] % STEP == 0)
+    pixels = np.full((4, len(keys), 2), np.nan)
+    for c, name in enumerate(calibration.rig.names):
+        for i, (frame, corner) in enumerate(keys):
+            if frame in detections[name]:
+                ids, xy = detections[name][frame]
+                j = np.flatnonzero(ids == corner)
+                if j.size:
+                    pixels[c, i] = xy[j[0]]
+    ours = triangulate(calibration.rig, pixels, threshold=10.0).points
+    reference = np.array([np.mean(theirs[k], axis=0) for k in keys])
+    ok = np.isfinite(ours).all(axis=1)
+    a, b = ours[ok], reference[ok]
+    assert len(a) > 200
+    ma, mb = a.mean(axis=0), b.mean(axis=0)
+    U, S, Vt = np.linalg.svd((a - ma).T @ (b - mb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    Q = Vt.T @ D @ U.T
+    scale = np.trace(np.diag(S) @ D) / np.sum((a - ma) ** 2)
+    residual = np.linalg.norm(scale * (a - ma) @ Q.T + mb - b, axis=1)
+    assert scale == pytest.approx(1.0, abs=0.01)
+    assert np.median(residual) < 0.003  # 3 mm, on a board 1 m or so from the cameras
+
+
 def test_cli_calibrate_writes_rig_report_and_dlt(data, tmp_path):
     from torch_gpdm.app.capture_rig_cli import build_parser
 
