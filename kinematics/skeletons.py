@@ -233,7 +233,6 @@ def bat_wing(side: str = "R", *, lengths: Mapping[str, float] | None = None, bas
     y left, z up) relative to the world."""
     if side not in ("R", "L"):
         raise ValueError(f"bat_wing: side is 'R' or 'L', got {side!r}")
-    deg = _DEG
     base = Link(f"shoulder_base_{side}", _translation_rows(f"shoulder_{side}"), origin_rpy=_TRANSLATION_ORIGIN_RPY,
                 points={f"shoulder_{side}": (0.0, 0.0, 0.0)})
     world_axes = rpy_to_matrix(torch.tensor(base_rpy, dtype=torch.float64))
@@ -241,7 +240,6 @@ def bat_wing(side: str = "R", *, lengths: Mapping[str, float] | None = None, bas
     relative = _translation_end_rotation().T @ shoulder
     wing, segments = _wing_links(side, base.name, (0.0, 0.0, 0.0), tuple(matrix_to_rpy(relative).tolist()),
                                  dict(lengths or {}))
-    del deg
     return KinematicTree([base] + wing, name=f"bat-wing-{side}", segments=segments, length_unit="cm", dtype=dtype)
 
 
