@@ -10,7 +10,7 @@ the calibration and triangulation modules, to 3-D marker trajectories).
   frame sets; ``capture.offsets``: offsets from a flash or from audio.
 * ``capture.detect``: white-marker detection by threshold + LoG (Lin et al., WACV 2017).
 
-This package knows cameras, videos, the sync hardware and images. It never imports
-``kinematics`` and uses nothing of ``torch_gpdm`` but its atomic file writers. Submodules are
+This package knows cameras, videos, the sync hardware and images. It imports neither
+``kinematics`` nor ``torch_gpdm`` (nor torch). Submodules are
 imported on demand (``from capture.session import Session``), so ``import capture`` stays light.
 """

@@ -1,7 +1,7 @@
 """Files: a small TOML writer, manifests, and named 3-D marker trajectories (CSV / NPZ).
 
-Atomic output (``atomic_write``, ``write_csv``, ``write_json``) is ``torch_gpdm.files``'s, re-exported
-here so that every file ``capture`` writes is renamed into place only once complete.
+Atomic output (``atomic_write``, ``write_csv``, ``write_json``) comes from :mod:`capture.files`,
+re-exported here so that every file ``capture`` writes is renamed into place only once complete.
 
 The marker CSV has the layout of the AEML bat data (``<marker>_X,<marker>_Y,<marker>_Z`` columns,
 one row per frame, ``NaN`` where a marker is missing, no time column), so ``kinematics`` and
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from torch_gpdm.files import atomic_write, write_csv
-from torch_gpdm.files import write_json as _write_json
+from .files import atomic_write, write_csv
+from .files import write_json as _write_json
 
 __all__ = [
     "MarkerTrajectories",
@@ -51,7 +51,7 @@ def _plain(value):
 
 
 def write_json(path, payload) -> Path:
-    """Pretty JSON, atomically (``torch_gpdm.files.write_json``); numpy values become plain numbers."""
+    """Pretty JSON, atomically (:func:`capture.files.write_json`); numpy values become plain numbers."""
     return _write_json(path, _plain(payload))
 
 
