@@ -1,7 +1,9 @@
 """Right-wing joint-angle fits of the real Cynopterus trials (AEML data, cm): per trial the
 frames, seconds and median / 95th-percentile marker residuals (targets 0.3 / 0.8 cm), and the
 500-frame fit time (target <= 10 s on a 2-core machine), through the same ``fit_trial`` as the
-``torch-gpdm kinematics fit`` command (median lengths, bundle-adjusted twists and offsets)."""
+``torch-gpdm kinematics fit`` command (median lengths, bundle-adjusted twists and offsets);
+and, per trial, a held-out check: constants calibrated on the first half, angles fitted on the
+second half with them fixed."""
 
 from __future__ import annotations
 
@@ -33,6 +35,13 @@ def main() -> None:
              median_residual_cm=report["median_residual"], p95_residual_cm=report["p95_residual"],
              max_residual_cm=report["max_residual"], seconds=time.perf_counter() - started,
              calibration=args.calibration, target_median_cm=0.3, target_p95_cm=0.8)
+        # held out: calibrate on the first half, fit the second half with those constants fixed
+        half = trajectory.n_frames // 2
+        calibrated = fit_trial(bat_wing("R"), trajectory.frames(0, half), calibration=args.calibration).tree
+        held = fit_trial(calibrated, trajectory.frames(half, None), calibration="none").report()
+        emit("kinematics_fit_right_wing_held_out", trial=f"Cynopterus_{trial}", frames=held["frames"],
+             median_residual_cm=held["median_residual"], p95_residual_cm=held["p95_residual"],
+             calibrated_on="first half", calibration=args.calibration)
     trajectory = read_marker_csv(require(DATA / "BatData_Riskin_Cynopterus_05.csv")).frames(0, args.frames)
     started = time.perf_counter()
     report = fit_trial(bat_wing("R"), trajectory, calibration=args.calibration).report()

@@ -131,16 +131,16 @@ def refine_constants(tree: KinematicTree, angles: torch.Tensor, markers: torch.T
         params += [(f"offset_{axis}", int(i)) for i in pidx.tolist() for axis in "xyz"]
     dtype = angles.dtype
     scales = torch.tensor([angle_scale if kind in ("alpha", "theta") else length_scale for kind, _ in params],
-                          dtype=dtype)
-    start = _values(tree, params, dtype)
+                          dtype=dtype, device=angles.device)
+    start = _values(tree, params, angles)
     ok = torch.isfinite(angles).all(-1)
     q, y = angles[ok], markers[ok]
     visible = torch.isfinite(y).all(-1)
     weight = visible.to(dtype).unsqueeze(-1)
     y0 = torch.where(visible.unsqueeze(-1), y, torch.zeros_like(y))
     prior_weight = noise**2 * q.shape[0] / scales**2
-    eye = torch.eye(tree.n_joints, dtype=dtype)
-    lower, upper = tree.lower.to(dtype), tree.upper.to(dtype)
+    eye = torch.eye(tree.n_joints, dtype=dtype, device=angles.device)
+    lower, upper = tree.lower.to(angles), tree.upper.to(angles)
 
     def total_cost(q, p):
         x = tree.point_positions(q, pidx)
@@ -188,8 +188,8 @@ def refine_constants(tree: KinematicTree, angles: torch.Tensor, markers: torch.T
     return refitted, history
 
 
-def _values(tree: KinematicTree, params, dtype) -> torch.Tensor:
-    return torch.tensor([tree.get_parameter(kind, i) for kind, i in params], dtype=dtype)
+def _values(tree: KinematicTree, params, like: torch.Tensor) -> torch.Tensor:
+    return torch.tensor([tree.get_parameter(kind, i) for kind, i in params], dtype=like.dtype, device=like.device)
 
 
 def _set_values(tree: KinematicTree, params, values: torch.Tensor) -> None:

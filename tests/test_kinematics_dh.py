@@ -157,3 +157,11 @@ def test_bad_trees_and_joint_vectors_are_named():
         DHJoint("bad", lower=1.0, upper=0.0)
     with pytest.raises(ValueError, match="type must be"):
         DHJoint("bad", "spherical")
+
+
+def test_dtype_follows_the_joint_values():
+    tree = bat_wing("R")
+    q = torch.zeros(2, tree.n_joints, dtype=torch.float32)
+    assert tree.point_positions(q).dtype == torch.float32
+    assert tree.point_jacobian(q)[1].dtype == torch.float32
+    torch.testing.assert_close(tree.point_positions(q), tree.point_positions(q.double()).float())

@@ -204,3 +204,12 @@ def test_joint_trajectories_feed_a_gpdm():
     assert [r.shape for r in runs] == [(15, tree.n_joints), (14, tree.n_joints)]
     model = GPDM(runs, 3, order=1)
     assert torch.isfinite(model.neg_log_posterior())
+
+
+def test_float32_skeleton_fits_in_float32():
+    tree = bat_wing("R", dtype=torch.float32)
+    q_true = smooth_wing_motion(bat_wing("R"), 10, seed=9)
+    markers, points = wing_markers(bat_wing("R"), q_true)
+    fit = fit_joint_angles(tree, markers.float(), points)
+    assert fit.angles.dtype == torch.float32 and fit.residuals.dtype == torch.float32
+    assert float(fit.residuals.max()) < 1e-3  # cm: float32 rounding of ~20 cm coordinates
