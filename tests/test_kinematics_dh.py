@@ -165,3 +165,68 @@ def test_dtype_follows_the_joint_values():
     assert tree.point_positions(q).dtype == torch.float32
     assert tree.point_jacobian(q)[1].dtype == torch.float32
     torch.testing.assert_close(tree.point_positions(q), tree.point_positions(q.double()).float())
+
+
+def _np_dh(theta, d, a, alpha):
+    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
+    return torch.tensor([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d],
+                         [0, 0, 0, 1]], dtype=torch.float64)
+
+
+def test_branch_from_a_middle_frame_with_an_origin_matches_a_hand_composition():
+    links = [
+        Link("arm", [DHJoint("q1", a=1.0, alpha=0.3), DHJoint("q2", a=0.8)],
+             points={"tip": (0.0, 0.0, 0.0), "mid": {"offset": (0.0, 0.2, 0.0), "frame": "q1"}}),
+        Link("side", [DHJoint("q3", "revolute", d=0.1, a=0.3, alpha=-0.4), DHJoint("q4", "prismatic", alpha=0.2)],
+             parent="arm", parent_frame="q1", origin_xyz=(0.0, 0.0, 0.5), origin_rpy=(0.1, -0.2, 0.3),
+             points={"end": (0.05, 0.0, 0.0)}),
+        Link("other", [DHJoint("q5", a=0.4)], parent="arm", points={"far": (0.0, 0.0, 0.1)}),
+    ]
+    tree = KinematicTree(links)
+    q1, q2, q3, q4, q5 = 0.4, -0.7, 1.1, 0.25, 0.6
+    q = torch.tensor([q1, q2, q3, q4, q5], dtype=torch.float64)
+    f1 = _np_dh(q1, 0, 1.0, 0.3)
+    f2 = f1 @ _np_dh(q2, 0, 0.8, 0)
+    origin = torch.eye(4, dtype=torch.float64)
+    origin[:3, :3] = rpy_to_matrix(torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64))
+    origin[:3, 3] = torch.tensor([0.0, 0.0, 0.5])
+    f3 = f1 @ origin @ _np_dh(q3, 0.1, 0.3, -0.4)
+    f4 = f3 @ _np_dh(0.0, q4, 0.0, 0.2)
+    f5 = f2 @ _np_dh(q5, 0, 0.4, 0)
+
+    def apply(frame, offset):
+        return (frame @ torch.tensor([*offset, 1.0], dtype=torch.float64))[:3]
+
+    expected = {"tip": f2[:3, 3], "mid": apply(f1, (0.0, 0.2, 0.0)), "end": apply(f4, (0.05, 0.0, 0.0)),
+                "far": apply(f5, (0.0, 0.0, 0.1))}
+    got = tree.point_positions(q, list(expected))
+    for i, name in enumerate(expected):
+        torch.testing.assert_close(got[i], expected[name], rtol=0, atol=1e-14, msg=name)
+    _, jac = tree.point_jacobian(q.unsqueeze(0))
+    auto = torch.autograd.functional.jacobian(lambda v: tree.point_positions(v), q)
+    torch.testing.assert_close(jac[0], auto, rtol=0, atol=1e-13)
+
+
+def test_modified_rows_with_origins_jacobians_match_autograd():
+    links = [
+        Link("arm", [DHJoint("q1", a=0.2, alpha=0.3, convention="modified"),
+                     DHJoint("q2", "prismatic", a=0.8, alpha=-0.5, convention="modified")],
+             points={"tip": (0.1, 0.0, 0.0)}),
+        Link("side", [DHJoint("q3", d=0.1, a=0.3, alpha=-0.4, convention="modified")], parent="arm",
+             parent_frame="q1", origin_xyz=(0.0, 0.1, 0.5), origin_rpy=(0.1, -0.2, 0.3),
+             points={"end": (0.05, 0.02, 0.0)}),
+    ]
+    tree = KinematicTree(links)
+    q = torch.tensor([[0.4, 0.3, 1.1], [-0.2, -0.1, 0.5]], dtype=torch.float64)
+    _, jac = tree.point_jacobian(q)
+    auto = torch.autograd.functional.jacobian(lambda v: tree.point_positions(v).sum(0), q)
+    torch.testing.assert_close(jac, auto.permute(2, 0, 1, 3), rtol=0, atol=1e-13)
+    params = [(kind, tree.frame_index(f)) for f in ("q1", "q2", "q3") for kind in ("theta", "d", "a", "alpha")]
+    params += [("origin_y", tree.frame_index("q3"))]
+    _, pjac = tree.parameter_jacobian(q, params)
+    names = ["theta", "d", "a", "alpha", "origin_xyz"]
+    values = {n: getattr(tree, n).detach().clone() for n in names}
+    auto = torch.func.jacrev(lambda v: torch.func.functional_call(tree, v, (q,)))(values)
+    for k, (kind, index) in enumerate(params):
+        expected = auto["origin_xyz"][..., index, 1] if kind == "origin_y" else auto[kind][..., index]
+        torch.testing.assert_close(pjac[..., k], expected, rtol=0, atol=1e-13, msg=f"{kind} {index}")
