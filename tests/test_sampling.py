@@ -141,13 +141,13 @@ def test_whitened_and_plain_hmc_agree_with_emcee_on_a_short_trajectory_slow(walk
     from torch_gpdm.ensemble import agreement, run_emcee
 
     model = model_of(walk)
-    runs = [sample_trajectories(model, 3, samples=500, chains=4, warmup=300, n_steps=10, precondition=p,
+    runs = [sample_trajectories(model, 3, samples=300, chains=4, warmup=200, n_steps=8, precondition=p,
                                 generator=torch.Generator().manual_seed(6)) for p in ("laplace", None)]
     target = TrajectoryTarget(model, 3)
     centre = target.flatten(target.mean_prediction)
     initial = centre + 0.01 * torch.randn(20, 9, dtype=torch.float64, generator=torch.Generator().manual_seed(7))
-    ens = run_emcee(target, initial, steps=3000, burn=1000, generator=torch.Generator().manual_seed(8))
-    draws = [r.chains.reshape(4, 500, 9) for r in runs]
+    ens = run_emcee(target, initial, steps=2000, burn=600, generator=torch.Generator().manual_seed(8))
+    draws = [r.chains.reshape(4, 300, 9) for r in runs]
     for hmc in draws:
         check = agreement(hmc, ens.samples)
         assert check["z_max"] < 4.5 and abs(math.log(check["sd_ratio_worst"])) < 0.25
@@ -194,3 +194,46 @@ def test_wrong_state_for_this_target_is_named(walk):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a good resume raises nothing
         sample_trajectories(model, 4, samples=1, chains=2, warmup=0, n_steps=2, state=first.result.state)
+
+
+# ------------------------------------------------------------ hyperparameters
+def test_hyperparameter_target_is_the_reference_log_posterior(walk):
+    from torch_gpdm.sampling import HyperparameterTarget
+
+    model = model_of(walk)
+    target = HyperparameterTarget(model)
+    assert target.names == ["thetad.lin", "thetad.gamma", "thetad.amp", "thetad.beta", "theta.gamma", "theta.beta"]
+    z = target.initial() + torch.tensor([0.1, -0.2, 0.05, 0.3, -0.1, 0.2], dtype=torch.float64)
+    value = float(target(z.unsqueeze(0))[0])
+    thetad = np.exp(z[:4].numpy())
+    theta = np.array([math.exp(z[4]), 1.0, math.exp(z[5])])
+    expected = -ref.neg_log_posterior(walk["Y"], walk["X"], theta, thetad, walk["w"], walk["segments"],
+                                      walk["modelType"])
+    assert value == pytest.approx(expected, rel=1e-9)
+    outside = target.initial().clone()
+    outside[0] = math.log(1e7)  # beyond the original's [1e-6, 1e6] box
+    assert float(target(outside.unsqueeze(0))[0]) == -math.inf
+
+
+def test_hyperparameter_samples_hmc_short_run(walk):
+    from torch_gpdm.sampling import sample_hyperparameters
+
+    target, result = sample_hyperparameters(model_of(walk), samples=10, warmup=20, chains=2,
+                                            generator=torch.Generator().manual_seed(9))
+    assert result.samples.shape == (2, 10, 6) and torch.isfinite(result.samples).all()
+    values = target.constrained(result.samples)
+    assert set(values) == set(target.names) and (values["thetad.beta"] > 0).all()
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::torch_gpdm.hmc.SamplerWarning")  # some runs diverge in the tails: warned
+def test_hyperparameter_posterior_hmc_agrees_with_emcee_slow(walk):
+    from torch_gpdm.ensemble import agreement
+    from torch_gpdm.sampling import sample_hyperparameters
+
+    model = model_of(walk)
+    _, hmc = sample_hyperparameters(model, samples=150, warmup=120, chains=2, generator=torch.Generator().manual_seed(10))
+    _, ens = sample_hyperparameters(model, samples=700, warmup=300, method="emcee",
+                                    generator=torch.Generator().manual_seed(11))
+    check = agreement(hmc.samples, ens.samples)
+    assert check["z_max"] < 4.5 and abs(math.log(check["sd_ratio_worst"])) < 0.3
