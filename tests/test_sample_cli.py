@@ -50,6 +50,9 @@ def test_sample_writes_samples_diagnostics_and_figure(checkpoint, tmp_path, caps
     again = tmp_path / "again"
     assert main(argv[:-4] + ["--out", str(again), "--seed", "3"]) == 0
     assert np.array_equal(np.load(again / "samples.npz")["latents"], arrays["latents"])
+    plain = tmp_path / "plain"
+    assert main(argv[:-4] + ["--out", str(plain), "--precondition", "none"]) == 0
+    assert json.loads((plain / "diagnostics.json").read_text())["precondition"] == "none"
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):

@@ -215,6 +215,18 @@ def test_hyperparameter_target_is_the_reference_log_posterior(walk):
     assert float(target(outside.unsqueeze(0))[0]) == -math.inf
 
 
+def test_hyperparameter_and_latent_target_moves_the_latents_too(walk):
+    from torch_gpdm.sampling import HyperparameterTarget
+
+    target = HyperparameterTarget(model_of(walk), latents=True)
+    assert target.dim == 6 + 130 * 3 and target.names[6] == "X[0,0]"
+    z = target.initial().clone()
+    z[6:] += 0.01
+    expected = -ref.neg_log_posterior(walk["Y"], walk["X"] + 0.01, walk["theta"], walk["thetad"], walk["w"],
+                                      walk["segments"], walk["modelType"])
+    assert float(target(z.unsqueeze(0))[0]) == pytest.approx(expected, rel=1e-9)
+
+
 def test_hyperparameter_samples_hmc_short_run(walk):
     from torch_gpdm.sampling import sample_hyperparameters
 

@@ -43,14 +43,16 @@ def cmd_sample(args) -> int:
     chains = min(args.chains, args.samples)
     per_chain = math.ceil(args.samples / chains)
     generator = torch.Generator(device=model.X.device).manual_seed(args.seed)
-    options = {"adapt_step_size": args.adapt, "adapt_mass": args.adapt_mass}
+    options = {"adapt_step_size": args.adapt, "adapt_mass": args.adapt_mass,
+               "precondition": None if args.precondition == "none" else args.precondition}
     result = sample_trajectories(model, args.steps, per_chain, chains=chains, warmup=args.warmup,
                                  n_steps=args.leapfrog, generator=generator, progress=args.progress, **options)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = result.summary()
     report.update(model=str(args.model), seed=args.seed, warmup=args.warmup, leapfrog=args.leapfrog,
-                  adapt_step_size=args.adapt, adapt_mass=args.adapt_mass, torch_gpdm_version=__version__)
+                  adapt_step_size=args.adapt, adapt_mass=args.adapt_mass, precondition=args.precondition,
+                  torch_gpdm_version=__version__)
     write_trajectory(out / "samples.csv", model, result.latents)
     _save_npz(out / "samples.npz", latents=result.latents, obs_mean=result.obs_mean, obs_var=result.obs_var,
               mean_prediction=result.mean_prediction, start=result.start)
@@ -84,6 +86,9 @@ def register(commands) -> None:
     parser.add_argument("--adapt", choices=("dual_averaging", "band"), default="dual_averaging",
                         help="step-size rule: dual averaging to 0.8, or the original's 0.6-0.9 band")
     parser.add_argument("--adapt-mass", action="store_true", help="adapt a diagonal mass matrix in warm-up")
+    parser.add_argument("--precondition", choices=("laplace", "none"), default="laplace",
+                        help="sample in coordinates whitened at the mode (default), or move the latents "
+                             "themselves as the original code did")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
     parser.set_defaults(run=cmd_sample)
