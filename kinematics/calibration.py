@@ -75,9 +75,25 @@ def segment_lengths(tree: KinematicTree, markers: MarkerTrajectory, points: Mapp
 def calibrate_lengths(tree: KinematicTree, markers: MarkerTrajectory, points: Mapping[str, str],
                       *, segments: Sequence[str] | None = None) -> tuple[KinematicTree, dict[str, SegmentLength]]:
     """A copy of ``tree`` with its segment lengths set from ``markers`` (the given segments, or
-    all), and the per-segment calibration record."""
+    all), and the per-segment calibration record.
+
+    Every other length of the tree (link origins, point offsets, the ``a`` and ``d`` of rows
+    that are not segments) is scaled by the median ratio measured/default too, so a skeleton
+    given in cm fits a recording in mm or m, or a smaller species."""
     lengths = segment_lengths(tree, markers, points)
     calibrated = tree.copy()
+    ratios = [s.length / s.default for s in lengths.values() if s.measured and s.default > 0]
+    scale = float(np.median(ratios)) if ratios else 1.0
+    if scale != 1.0:
+        segment_rows = {(seg.param, calibrated.frame_index(seg.frame)) for seg in tree.segments}
+        with torch.no_grad():
+            calibrated.origin_xyz.mul_(scale)
+            calibrated.offsets.mul_(scale)
+            for kind in ("a", "d"):
+                values = getattr(calibrated, kind)
+                for f in range(calibrated.n_frames):
+                    if (kind, f) not in segment_rows:
+                        values[f] *= scale
     chosen = list(lengths) if segments is None else list(segments)
     for name in chosen:
         if name not in lengths:
@@ -103,7 +119,7 @@ def wing_constants(tree: KinematicTree) -> list[tuple[str, int]]:
 
 def refine_constants(tree: KinematicTree, angles: torch.Tensor, markers: torch.Tensor, points: Sequence[str],
                      params: Sequence[tuple[str, int]], *, offsets: bool = True, rounds: int = 10,
-                     length_scale: float = 1.0, angle_scale: float = 0.5,
+                     length_scale: float | None = None, angle_scale: float = 0.5,
                      noise: float = 0.1) -> tuple[torch.Tensor, list[float]]:
     """Calibrate DH constants (and the marker offsets) jointly with the joint angles of a whole
     trial, in place: bundle adjustment.
@@ -112,8 +128,9 @@ def refine_constants(tree: KinematicTree, angles: torch.Tensor, markers: torch.T
     angles at once; the angles are eliminated frame by frame (a batched Schur complement), so a
     step costs one ``(J, J)`` solve per frame and one ``(K, K)`` solve. A Gaussian prior keeps
     each constant near its starting value (``length_scale`` in data units for lengths and
-    offsets, ``angle_scale`` radians for angles), weighted as ``noise**2`` per frame, so a
-    constant the markers do not determine stays put.
+    offsets, default a fifth of the median segment length; ``angle_scale`` radians for
+    angles), weighted as ``(noise * length_scale)**2`` per frame, so a constant the markers do
+    not determine stays put.
 
     Args:
         tree: the skeleton; its constants are changed.
@@ -130,6 +147,9 @@ def refine_constants(tree: KinematicTree, angles: torch.Tensor, markers: torch.T
     if offsets:
         params += [(f"offset_{axis}", int(i)) for i in pidx.tolist() for axis in "xyz"]
     dtype = angles.dtype
+    if length_scale is None:
+        segs = [abs(tree.get_parameter(seg.param, tree.frame_index(seg.frame))) for seg in tree.segments]
+        length_scale = 0.2 * float(np.median(segs)) if segs else 1.0
     scales = torch.tensor([angle_scale if kind in ("alpha", "theta") else length_scale for kind, _ in params],
                           dtype=dtype, device=angles.device)
     start = _values(tree, params, angles)
@@ -138,7 +158,7 @@ def refine_constants(tree: KinematicTree, angles: torch.Tensor, markers: torch.T
     visible = torch.isfinite(y).all(-1)
     weight = visible.to(dtype).unsqueeze(-1)
     y0 = torch.where(visible.unsqueeze(-1), y, torch.zeros_like(y))
-    prior_weight = noise**2 * q.shape[0] / scales**2
+    prior_weight = (noise * length_scale) ** 2 * q.shape[0] / scales**2
     eye = torch.eye(tree.n_joints, dtype=dtype, device=angles.device)
     lower, upper = tree.lower.to(angles), tree.upper.to(angles)
 

@@ -51,6 +51,8 @@ class TrialFit:
         out["seconds"] = float(self.seconds)
         out["skeleton"] = self.tree.name
         out["calibration"] = self.calibration
+        if self.calibration != "none":  # lengths came from the markers: the residuals are in their unit
+            out["units"] = None
         out["segment_lengths"] = {name: {"length": s.length, "measured": s.measured, "frames": s.frames,
                                          "std": s.std if s.measured else None}
                                   for name, s in self.lengths.items()}

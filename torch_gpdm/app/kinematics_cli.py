@@ -56,6 +56,7 @@ def cmd_fit(args) -> int:
                        smoothness=args.smoothness, progress=args.progress)
     report = result.report()
     report["source"] = str(args.markers_csv)
+    report["units"] = args.units or report["units"] or "the marker file's unit"
     report["joints_csv"] = str(args.out)
     revolute = [bool(result.tree.is_revolute[result.tree.frame_index(j)]) for j in result.tree.joint_names]
     result.fit.write_csv(args.out, degrees=args.degrees, revolute=revolute)
@@ -106,6 +107,7 @@ def register(commands) -> None:
     fit.add_argument("--smoothness", type=float, default=0.0, help="weight of the temporal smoothness pass")
     fit.add_argument("--frames", type=_frames, help="frame range START:STOP (0-based rows)")
     fit.add_argument("--degrees", action="store_true", help="write revolute joints in degrees")
+    fit.add_argument("--units", help="the marker file's length unit, for the report (e.g. cm; the files do not say)")
     fit.add_argument("--save-skeleton", type=Path, help="write the calibrated skeleton (.toml or .json)")
     fit.add_argument("--progress", action="store_true", help="show a progress bar")
     fit.set_defaults(run=cmd_fit)
