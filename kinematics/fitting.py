@@ -229,7 +229,7 @@ def _observed_joints(tree: KinematicTree, pidx: torch.Tensor) -> torch.Tensor:
 
 def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequence[str], *,
                      marker_names: Sequence[str] | None = None, frame_index=None, min_markers: int | None = None,
-                     block: int = 8, iterations: int = 12, restarts: int = 32, restart_gap: int = 10,
+                     block: int = 8, iterations: int = 12, restarts: int = 24, restart_gap: int = 10,
                      restart_factor: float = 2.5, smoothness: float = 0.0, polish_iterations: int = 10,
                      initial: torch.Tensor | None = None, start: torch.Tensor | None = None, repair: bool = True,
                      seed: int = 0, progress: bool = False) -> JointFit:
@@ -384,14 +384,14 @@ def _fill_from_neighbours(angles: torch.Tensor) -> torch.Tensor:
 
 
 def _residual_floor(markers: torch.Tensor, visible: torch.Tensor) -> float:
-    """RMS residuals below this never trigger a restart: 4% of the markers' typical spread
+    """RMS residuals below this never trigger a restart: 0.5% of the markers' typical spread
     about their centroid (so the rule does not depend on the data's unit)."""
     w = visible.to(markers.dtype).unsqueeze(-1)
     y = torch.where(visible.unsqueeze(-1), markers, torch.zeros_like(markers))
     centroid = (y * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp_min(1)
     spread = torch.sqrt((((y - centroid) * w) ** 2).sum((1, 2)) / visible.sum(1).clamp_min(1))
     spread = spread[visible.sum(1) >= 2]
-    return 0.04 * float(spread.median()) if len(spread) else 0.0
+    return 0.005 * float(spread.median()) if len(spread) else 0.0
 
 
 def _frame_rms(tree, angles, markers, visible, pidx) -> torch.Tensor:

@@ -213,3 +213,24 @@ def test_float32_skeleton_fits_in_float32():
     fit = fit_joint_angles(tree, markers.float(), points)
     assert fit.angles.dtype == torch.float32 and fit.residuals.dtype == torch.float32
     assert float(fit.residuals.max()) < 1e-3  # cm: float32 rounding of ~20 cm coordinates
+
+
+def test_a_recording_in_mm_fits_the_cm_skeleton_after_length_calibration():
+    from kinematics.skeletons import bat_skeleton, skeleton_from_dict, skeleton_to_dict
+
+    data = skeleton_to_dict(bat_skeleton(legs=(), tail=False))
+    for link in data["links"]:  # the same bat, every length in mm
+        link["origin_xyz"] = [10.0 * v for v in link.get("origin_xyz", (0.0, 0.0, 0.0))]
+        for spec in link.get("points", {}).values():
+            spec["offset"] = [10.0 * v for v in spec["offset"]]
+        for joint in link["joints"]:
+            joint["a"], joint["d"] = 10.0 * joint["a"], 10.0 * joint["d"]
+    truth = skeleton_from_dict(data)
+    q = smooth_wing_motion(truth, 12, seed=10)
+    names = [m for m, p in AEML_BAT_MARKERS.items() if p in truth.point_names]
+    markers = truth.point_positions(q, [AEML_BAT_MARKERS[m] for m in names])
+    result = fit_trial(bat_skeleton(legs=(), tail=False), MarkerTrajectory(names, markers.numpy()),
+                       calibration="lengths")
+    assert result.report()["p95_residual"] < 1e-4  # mm
+    radius = result.tree.get_parameter("a", result.tree.frame_index("elbow_R_flexion"))
+    assert abs(radius - 63.0) < 1e-6
