@@ -13,9 +13,11 @@ into the manifest's integer ``offset`` and ``subframe``.
   rolling shutter would give more; it is not modelled).
 * Audio: cross-correlation (FFT, optional PHAT weighting), peak refined by a parabola.
   ``read_audio`` reads WAV files with the standard library. OpenCV's video reader does not
-  expose audio and no dependency of this package decodes AAC, so audio inside MP4/MOV (GoPro)
-  is decoded only by an ``ffmpeg`` executable on ``PATH`` when there is one; otherwise extract
-  the tracks to WAV first and pass them as ``audio={camera: path}``.
+  expose audio; the audio inside MP4/MOV (AAC from GoPro cameras) is read with PyAV
+  (``capture.media.read_audio_track``, the ``video`` extra: chapters joined, sample 0 at the
+  first video frame), or else by an ``ffmpeg`` executable on ``PATH`` (first chapter only, the
+  audio stream's own start). Without either, extract the tracks to WAV and pass them as
+  ``audio={camera: path}``.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import cv2
 import numpy as np
 
 from .errors import CaptureError
+from .media import INSTALL_HINT, av_available, read_audio_track
 
 __all__ = [
     "audio_delay",
@@ -127,7 +130,9 @@ def audio_delay(reference, other, rate: float, *, max_lag: float | None = None, 
 def read_audio(path, rate: int = 48000) -> tuple[np.ndarray, float]:
     """Mono samples ``(N,)`` in [-1, 1] and the sample rate of an audio track.
 
-    WAV is read with the standard library; other files need ``ffmpeg`` on ``PATH``."""
+    WAV is read with the standard library; other files (the audio of a video) with PyAV at
+    their own rate, aligned to the first video frame, or else with ``ffmpeg`` on ``PATH``,
+    resampled to ``rate``."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {path}")
@@ -146,11 +151,14 @@ def read_audio(path, rate: int = 48000) -> tuple[np.ndarray, float]:
             data = np.frombuffer(raw, dtype).astype(np.float64)
             data = (data - 128) / 128 if width == 1 else data / float(np.iinfo(dtype).max)
         return data.reshape(-1, channels).mean(axis=1), float(fs)
+    if av_available():
+        return read_audio_track(path)
     ffmpeg = shutil.which("ffmpeg")
     if ffmpeg is None:
         raise CaptureError(
-            f"cannot decode the audio of {path}: OpenCV does not read audio and no 'ffmpeg' executable is on PATH. "
-            "Install ffmpeg, or extract the track to WAV (ffmpeg -i IN.MP4 -vn -ac 1 OUT.wav) and pass that.")
+            f"cannot decode the audio of {path}: OpenCV does not read audio, PyAV is not installed "
+            f"({INSTALL_HINT}) and no 'ffmpeg' executable is on PATH. Install either, or extract the track "
+            "to WAV (ffmpeg -i IN.MP4 -vn -ac 1 OUT.wav) and pass that.")
     result = subprocess.run([ffmpeg, "-v", "error", "-i", str(path), "-vn", "-ac", "1", "-ar", str(rate),
                              "-f", "s16le", "-"], capture_output=True, check=False)
     if result.returncode != 0 or not result.stdout:
@@ -159,9 +167,15 @@ def read_audio(path, rate: int = 48000) -> tuple[np.ndarray, float]:
 
 
 def offsets_from_audio(session, reference: str | None = None, max_lag: float = 10.0, audio=None,
-                       phat: bool = True) -> dict[str, float]:
-    """``{camera: offset in frames}`` from the audio of each camera's first file (or from
-    ``audio = {camera: path}``, e.g. WAV files extracted beforehand)."""
+                       phat: bool = True, seconds: float | None = None,
+                       progress: bool = False) -> dict[str, float]:
+    """``{camera: offset in frames}`` from the cameras' own audio tracks (or from
+    ``audio = {camera: path}``, e.g. WAV files extracted beforehand).
+
+    With PyAV each camera's chapters are joined and its audio is placed on its own frame clock
+    (sample 0 at its first frame), so the offset holds for the frames even when a camera starts
+    its audio late. ``seconds``: use only the first ``seconds`` of each track (the clap at the
+    start of a long recording); ``max_lag``: largest delay searched (s)."""
     if audio:
         missing = [name for name in session.names if name not in audio]
         if missing:
@@ -172,7 +186,15 @@ def offsets_from_audio(session, reference: str | None = None, max_lag: float = 1
     tracks = {}
     for spec in session.cameras:
         source = Path(audio[spec.name]) if audio else spec.files[0]
-        tracks[spec.name] = read_audio(source)
+        if source.suffix.lower() != ".wav" and av_available():
+            samples, fs = read_audio_track(spec.files if not audio else source, stop=seconds, progress=progress)
+        else:
+            samples, fs = read_audio(source)
+            if seconds is not None:
+                samples = samples[: round(seconds * fs)]
+        if not np.any(samples):
+            raise CaptureError(f"camera {spec.name} ({source}): the audio track is silent")
+        tracks[spec.name] = samples, fs
     ref, rate = tracks[reference]
     fps = session.fps or next(iter(session.sources.values())).fps
     out = {}

@@ -7,6 +7,10 @@ recording frame by frame or at random, decoding lazily: it holds one open decode
 
 Every failure names the file: unopenable or empty files, chapters whose frame rate or size differ,
 and files that end before the frame count their container promises (truncated).
+
+Frames are decoded with OpenCV. Container timestamps (``VideoSource.timestamps``) are read with
+PyAV when it is installed (``capture.media``): the exact ``pts * time_base`` of every frame, so a
+variable-frame-rate file shows its dropped and duplicated frames.
 """
 
 from __future__ import annotations
@@ -78,9 +82,21 @@ def probe(path) -> VideoInfo:
             raise VideoError(f"video {path} does not state its frame count or size; re-mux it (e.g. to .mkv)")
         if not fps > 0:
             raise VideoError(f"video {path} does not state its frame rate")
-        return VideoInfo(path, frames, fps, width, height)
+        return VideoInfo(path, frames, _nominal_fps(path, fps), width, height)
     finally:
         capture.release()
+
+
+def _nominal_fps(path: Path, mean_fps: float) -> float:
+    """The camera's frame rate: the container's base rate where PyAV reads it and it lies within
+    2 % of the mean rate OpenCV reports (which dropped or duplicated frames of a variable-rate
+    file pull off the nominal value); else the mean rate."""
+    from .media import av_available, nominal_frame_rate
+
+    if not av_available():
+        return mean_fps
+    base = nominal_frame_rate(path)
+    return base if base and abs(base - mean_fps) <= 0.02 * base else mean_fps
 
 
 def write_video(path, frames, fps: float, *, codec: str = "FFV1") -> Path:
@@ -264,11 +280,26 @@ class VideoSource:
         Raises ``VideoError`` naming the chapter that ends early."""
         return [len(times) for times in self._decode_times(progress, "checking")]
 
-    def timestamps(self, progress: bool = False) -> np.ndarray:
+    def timestamps(self, progress: bool = False, backend: str = "auto") -> np.ndarray:
         """``(N,)`` presentation times in seconds from the start of the first chapter (container
-        timestamps; chapters are placed end to end, one frame interval apart)."""
+        timestamps; chapters are placed end to end, one frame interval apart).
+
+        ``backend``: ``"av"`` reads each packet's ``pts * time_base`` with PyAV (exact, no
+        decoding; the ``video`` extra), ``"opencv"`` decodes every frame and reads OpenCV's
+        millisecond position, ``"auto"`` (default) uses PyAV when it is installed."""
+        if backend not in ("auto", "av", "opencv"):
+            raise ValueError(f"backend must be 'auto', 'av' or 'opencv', got {backend!r}")
+        from .media import av_available, frame_times
+
+        if backend == "av" or (backend == "auto" and av_available()):
+            chapters = []
+            for info in self.infos:
+                chapters.append(frame_times(info.path))
+                log.debug("%s: %d container timestamps", info.path, chapters[-1].size)
+        else:
+            chapters = self._decode_times(progress, "timestamps")
         times, offset = [], 0.0
-        for info, local in zip(self.infos, self._decode_times(progress, "timestamps")):
+        for info, local in zip(self.infos, chapters):
             if not local.size:
                 continue
             times.append(offset + local - local[0])

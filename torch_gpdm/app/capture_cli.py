@@ -4,8 +4,9 @@
   them on, record for ``--seconds``, stop; every command is logged with a host timestamp into the
   session (``--session DIR`` writes ``DIR/sync_log.json``). ``--dry-run`` runs the same sequence
   against a simulated dongle behind a pseudo-terminal instead of ``PORT``.
-* ``capture offsets SESSION``: the cameras' offsets from a flash (or from audio tracks), written
-  into the manifest with ``--write`` as integer ``offset`` + ``subframe``.
+* ``capture offsets SESSION``: the cameras' offsets from a flash (or ``--method audio``: from the
+  videos' own audio tracks, read with PyAV, or from ``--audio CAMERA=FILE.wav``), written into the
+  manifest with ``--write`` as integer ``offset`` + ``subframe``.
 * ``capture detect SESSION``: threshold + LoG marker detection in every frame set, written as a
   detection table (CSV) with a JSON report.
 
@@ -222,7 +223,8 @@ def cmd_offsets(args) -> int:
         try:
             if args.method == "audio":
                 offsets = offsets_from_audio(session, reference=args.reference, audio=audio or None,
-                                             max_lag=args.max_lag)
+                                             max_lag=args.max_lag, seconds=args.audio_seconds,
+                                             progress=args.progress)
             else:
                 start, stop = args.flash if args.flash is not None else (None, None)
                 offsets = offsets_from_flash(session, start=start or 0, stop=stop, reference=args.reference,
@@ -274,8 +276,11 @@ def register(commands) -> None:
     offsets.add_argument("--method", choices=("flash", "audio"), default="flash", help="default flash")
     offsets.add_argument("--flash", type=_frames, help="camera frames START:STOP to look for the flash in")
     offsets.add_argument("--audio", nargs="+", metavar="CAMERA=FILE",
-                         help="audio per camera (WAV); default the videos' own tracks (needs ffmpeg)")
+                         help="audio per camera (WAV); default the videos' own tracks (PyAV: "
+                              "pip install 'torch-gpdm[video]'; or an ffmpeg executable)")
     offsets.add_argument("--max-lag", type=float, default=10.0, help="largest audio delay searched, s")
+    offsets.add_argument("--audio-seconds", type=float, metavar="S",
+                         help="use only the first S seconds of each camera's audio (default: all)")
     offsets.add_argument("--reference", help="camera whose offset is 0 (default: the first)")
     offsets.add_argument("--write", action="store_true", help="write offset and subframe into the manifest")
     offsets.add_argument("--report", type=Path, help="JSON report to write")
