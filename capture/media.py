@@ -163,10 +163,11 @@ def read_audio_track(paths, *, stop: float | None = None, progress: bool = False
                 for frame in container.decode(stream):
                     data = _samples(frame)
                     if frame.pts is not None:
-                        begin = round((float(frame.pts * frame.time_base) - video_start + origin) * rate)
+                        tick = frame.time_base or stream.time_base
+                        begin = round((float(frame.pts * tick) - video_start + origin) * rate)
                         # after the first frame, trust timestamps only to their resolution
                         # (Matroska keeps milliseconds: 48 samples at 48 kHz)
-                        slack = 0 if first else max(1, int(np.ceil(rate * frame.time_base)))
+                        slack = 0 if first else max(1, int(np.ceil(rate * tick)))
                         if begin > at + slack:  # a gap, or audio that starts after the first frame
                             pieces.append(np.zeros(begin - at))
                             at = begin

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import warnings
 import wave
 from pathlib import Path
 
@@ -32,6 +33,8 @@ import numpy as np
 
 from .errors import CaptureError
 from .media import INSTALL_HINT, av_available, read_audio_track
+
+LONG_AUDIO_S = 600.0  # longer tracks make the FFT cross-correlation heavy: warn
 
 __all__ = [
     "audio_delay",
@@ -194,6 +197,10 @@ def offsets_from_audio(session, reference: str | None = None, max_lag: float = 1
                 samples = samples[: round(seconds * fs)]
         if not np.any(samples):
             raise CaptureError(f"camera {spec.name} ({source}): the audio track is silent")
+        if samples.size > LONG_AUDIO_S * fs:
+            warnings.warn(f"camera {spec.name}: cross-correlating {samples.size / fs:.0f} s of audio "
+                          f"(memory ~ {48 * samples.size / 2**30:.1f} GiB); pass seconds= (--audio-seconds) "
+                          "to use only the part with the sync sound", stacklevel=2)
         tracks[spec.name] = samples, fs
     ref, rate = tracks[reference]
     fps = session.fps or next(iter(session.sources.values())).fps
