@@ -9,6 +9,8 @@ import os
 import sys
 from pathlib import Path
 
+import torch
+
 from kinematics.markers import read_marker_csv
 from kinematics.skeletons import bat_wing
 from kinematics.trial import fit_trial
@@ -28,18 +30,25 @@ def main() -> None:
     print(f"{report['frames']} frames, {len(report['markers_used'])} markers: median residual "
           f"{report['median_residual']:.3f} cm, p95 {report['p95_residual']:.3f} cm, {report['seconds']:.1f} s")
 
-    # joint angles -> GPDM (observed joints only: digit 4 is seen by its tip alone in this trial)
+    # the wing's joint angles -> GPDM: not the shoulder's translation (where the bat is in the
+    # tunnel), nor joints no marker moves (none in this trial)
     tree, fit = result.tree, result.fit
-    keep = [j for j, name in enumerate(fit.joint_names) if name not in fit.unobserved_joints]
+    keep = [j for j, name in enumerate(fit.joint_names)
+            if name not in fit.unobserved_joints and bool(tree.is_revolute[tree.frame_index(name)])]
     runs = [run[:, keep] for run in fit.sequences(min_length=20)]
     model, _ = GPDM(runs, latent_dim=3, order=1).fit(rounds=2 if quick else 20)
 
-    # the model's mean joint trajectory -> predicted markers (what a tracker compares with images)
+    # the model's mean joint trajectory -> predicted markers (what a tracker compares with
+    # images), with the shoulder held where it was in the last fitted frame
     predicted, _ = model.project(model.mean_trajectory(50))
-    angles = fit.angles[0].expand(50, -1).clone()
+    angles = runs[-1].new_zeros(50, tree.n_joints) + fit.angles[fit.fitted][-1]
     angles[:, keep] = predicted.detach()
     markers = tree.point_positions(angles, fit.point_names)
-    print(f"predicted markers {tuple(markers.shape)}; first wrist position {markers[0, 2].tolist()}")
+    reach = (markers - markers[:, :1]).norm(dim=-1).max()
+    low, high = torch.cat(runs).amin(0), torch.cat(runs).amax(0)
+    inside = ((predicted >= low - 0.1) & (predicted <= high + 0.1)).float().mean()
+    print(f"predicted markers {tuple(markers.shape)}: farthest {reach:.1f} cm from the shoulder; "
+          f"{100 * inside:.0f}% of predicted angles within the fitted range")
 
 
 if __name__ == "__main__":
