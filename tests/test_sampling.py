@@ -199,7 +199,7 @@ def test_wrong_state_for_this_target_is_named(walk):
 
 # ------------------------------------------------------------ hyperparameters
 def test_hyperparameter_target_is_the_reference_log_posterior(walk):
-    from torch_gpdm.sampling import HyperparameterTarget
+    from torch_gpdm.hyperparameters import HyperparameterTarget
 
     model = model_of(walk)
     target = HyperparameterTarget(model)
@@ -217,7 +217,7 @@ def test_hyperparameter_target_is_the_reference_log_posterior(walk):
 
 
 def test_hyperparameter_and_latent_target_moves_the_latents_too(walk):
-    from torch_gpdm.sampling import HyperparameterTarget
+    from torch_gpdm.hyperparameters import HyperparameterTarget
 
     target = HyperparameterTarget(model_of(walk), latents=True)
     assert target.dim == 6 + 130 * 3 and target.names[6] == "X[0,0]"
@@ -229,7 +229,7 @@ def test_hyperparameter_and_latent_target_moves_the_latents_too(walk):
 
 
 def test_hyperparameter_samples_hmc_short_run(walk):
-    from torch_gpdm.sampling import sample_hyperparameters
+    from torch_gpdm.hyperparameters import sample_hyperparameters
 
     target, result = sample_hyperparameters(model_of(walk), samples=10, warmup=20, chains=2,
                                             generator=torch.Generator().manual_seed(9))
@@ -242,7 +242,7 @@ def test_hyperparameter_samples_hmc_short_run(walk):
 @pytest.mark.filterwarnings("ignore::torch_gpdm.hmc.SamplerWarning")  # some runs diverge in the tails: warned
 def test_hyperparameter_posterior_hmc_agrees_with_emcee_slow(walk):
     from torch_gpdm.ensemble import agreement
-    from torch_gpdm.sampling import sample_hyperparameters
+    from torch_gpdm.hyperparameters import sample_hyperparameters
 
     model = model_of(walk)
     _, hmc = sample_hyperparameters(model, samples=150, warmup=120, chains=2, generator=torch.Generator().manual_seed(10))
