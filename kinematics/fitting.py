@@ -295,54 +295,11 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
     angles = torch.full((T, tree.n_joints), float("nan"), dtype=dtype, device=device)
     fitted = torch.nonzero(enough).flatten().tolist()
 
-    def restart(t: int, guess: torch.Tensor | None) -> torch.Tensor:
-        starts = [_random_starts(tree, restarts, generator, markers), tree.zero(1, dtype=dtype)]
-        if guess is not None:
-            starts.append(guess.reshape(1, -1))
-        starts = torch.cat(starts)
-        n = starts.shape[0]
-        q, cost = solve_frames(tree, starts, markers[t].expand(n, M, 3), visible[t].expand(n, M), pidx,
-                               iterations=3 * iterations)
-        return q[torch.argmin(cost)]
-
     if start is None:
-        last, last_t = (None if initial is None else torch.as_tensor(initial, dtype=dtype, device=device)), None
-        blocks = []
-        current = []
-        for t in fitted:  # consecutive fitted frames, at most `block` to a block
-            if current and (t != current[-1] + 1 or len(current) == block):
-                blocks.append(current)
-                current = []
-            current.append(t)
-        blocks.append(current)
-        bar = tqdm(total=len(fitted), desc=f"fit {tree.name}", unit="frame", disable=not progress)
-        recent: list[float] = []  # per-frame RMS residuals of the last fitted frames
-        floor = _residual_floor(markers, visible)
-        restarted = 0
-        for rows in blocks:
-            if last is None or last_t is None or rows[0] - last_t > restart_gap:
-                last = restart(rows[0], last)
-                restarted += 1
-            idx = torch.tensor(rows, dtype=torch.long, device=device)
-            n_seen = visible[idx].sum(-1).to(dtype)
-            q, cost = solve_frames(tree, last.expand(len(rows), -1), markers[idx], visible[idx], pidx,
-                                   iterations=iterations)
-            rms = torch.sqrt(cost / n_seen)
-            typical = float(np.median(recent)) if len(recent) >= block else None
-            if typical is not None and float(rms.max()) > max(restart_factor * typical, floor):
-                # the warm start has fallen into a worse basin (the wing folds fast): start afresh
-                fresh, fresh_cost = solve_frames(tree, restart(rows[0], last).expand(len(rows), -1), markers[idx],
-                                                 visible[idx], pidx, iterations=iterations)
-                better = fresh_cost < cost
-                q = torch.where(better.unsqueeze(-1), fresh, q)
-                rms = torch.where(better, torch.sqrt(fresh_cost / n_seen), rms)
-                restarted += 1
-            angles[idx] = q
-            last, last_t = q[-1], rows[-1]
-            recent = (recent + rms.tolist())[-64:]
-            bar.update(len(rows))
-        log.info("%s: %d blocks, %d restarts", tree.name, len(blocks), restarted)
-        bar.close()
+        first = None if initial is None else torch.as_tensor(initial, dtype=dtype, device=device)
+        angles = _sweep(tree, markers, visible, pidx, fitted, first, block=block, iterations=iterations,
+                        restarts=restarts, restart_gap=restart_gap, restart_factor=restart_factor,
+                        generator=generator, progress=progress)
     else:
         start = torch.as_tensor(start, dtype=dtype, device=device)
         if start.shape != (T, tree.n_joints):
@@ -366,6 +323,65 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
     unobserved = [j for j, seen in zip(tree.joint_names, observed.tolist()) if not seen]
     return JointFit(list(tree.joint_names), angles, marker_names, points, residuals, frame_index, skipped,
                     unobserved, time.perf_counter() - started, tree.length_unit)
+
+
+def _best_of_restarts(tree, q_guess, target, seen, pidx, restarts, iterations, generator) -> torch.Tensor:
+    """``(J,)``: the best of ``restarts`` random starts, the zero pose and ``q_guess`` for one frame."""
+    starts = [_random_starts(tree, restarts, generator, target), tree.zero(1, dtype=target.dtype)]
+    if q_guess is not None:
+        starts.append(q_guess.reshape(1, -1))
+    starts = torch.cat(starts)
+    n = starts.shape[0]
+    q, cost = solve_frames(tree, starts, target.expand(n, -1, 3), seen.expand(n, -1), pidx, iterations=iterations)
+    return q[torch.argmin(cost)]
+
+
+def _sweep(tree, markers, visible, pidx, fitted, first, *, block, iterations, restarts, restart_gap,
+           restart_factor, generator, progress) -> torch.Tensor:
+    """``(T, J)`` angles of the frames ``fitted`` (NaN elsewhere), in warm-started blocks of
+    consecutive frames (see the module docstring)."""
+    T = markers.shape[0]
+    angles = torch.full((T, tree.n_joints), float("nan"), dtype=markers.dtype, device=markers.device)
+    blocks, current = [], []
+    for t in fitted:  # consecutive fitted frames, at most `block` to a block
+        if current and (t != current[-1] + 1 or len(current) == block):
+            blocks.append(current)
+            current = []
+        current.append(t)
+    blocks.append(current)
+
+    def restart(t: int, guess):
+        return _best_of_restarts(tree, guess, markers[t], visible[t], pidx, restarts, 3 * iterations, generator)
+
+    bar = tqdm(total=len(fitted), desc=f"fit {tree.name}", unit="frame", disable=not progress)
+    recent: list[float] = []  # per-frame RMS residuals of the last fitted frames
+    floor = _residual_floor(markers, visible)
+    last, last_t, restarted = first, None, 0
+    for rows in blocks:
+        if last is None or last_t is None or rows[0] - last_t > restart_gap:
+            last = restart(rows[0], last)
+            restarted += 1
+        idx = torch.tensor(rows, dtype=torch.long, device=markers.device)
+        n_seen = visible[idx].sum(-1).to(markers.dtype)
+        q, cost = solve_frames(tree, last.expand(len(rows), -1), markers[idx], visible[idx], pidx,
+                               iterations=iterations)
+        rms = torch.sqrt(cost / n_seen)
+        typical = float(np.median(recent)) if len(recent) >= block else None
+        if typical is not None and float(rms.max()) > max(restart_factor * typical, floor):
+            # the warm start has fallen into a worse basin (the wing folds fast): start afresh
+            fresh, fresh_cost = solve_frames(tree, restart(rows[0], last).expand(len(rows), -1), markers[idx],
+                                             visible[idx], pidx, iterations=iterations)
+            better = fresh_cost < cost
+            q = torch.where(better.unsqueeze(-1), fresh, q)
+            rms = torch.where(better, torch.sqrt(fresh_cost / n_seen), rms)
+            restarted += 1
+        angles[idx] = q
+        last, last_t = q[-1], rows[-1]
+        recent = (recent + rms.tolist())[-64:]
+        bar.update(len(rows))
+    bar.close()
+    log.info("%s: %d blocks, %d restarts", tree.name, len(blocks), restarted)
+    return angles
 
 
 def _fill_from_neighbours(angles: torch.Tensor) -> torch.Tensor:
