@@ -175,3 +175,24 @@ def test_dh_chain_tool_frame():
     chain = dh_chain([DHJoint("q", a=1.0)], tool=tool)
     tip = chain.point_positions(torch.tensor([0.0], dtype=torch.float64), ["tool"])[0]
     torch.testing.assert_close(tip, torch.tensor([1.0, 0.0, 0.1], dtype=torch.float64))
+
+
+def test_cli_fit_with_a_user_skeleton_file_and_marker_map(tmp_path):
+    # a planar three-link arm from a DH table, with markers named by another lab's convention
+    table = tmp_path / "arm.csv"
+    table.write_text("link,parent,name,type,theta,d,a,alpha\nupper,,shoulder,revolute,0,0,2.0,0\n"
+                     "fore,upper,elbow,revolute,0,0,1.5,0\nhand,fore,wrist,revolute,0,0,0.5,0\n")
+    tree = read_dh_csv(table)
+    q = torch.stack([torch.linspace(0.1, 1.0, 10), torch.linspace(-0.5, 0.4, 10), torch.linspace(0.3, -0.3, 10)], -1)
+    x = tree.point_positions(q.double(), ["upper_tip", "fore_tip", "hand_tip"]).numpy()
+    markers = _write_marker_csv(tmp_path / "arm_markers.csv", ["ELB", "WRI", "FIN"], x)
+    mapping = tmp_path / "map.json"
+    mapping.write_text(json.dumps({"ELB": "upper_tip", "WRI": "fore_tip", "FIN": "hand_tip"}))
+    report = tmp_path / "fit.json"
+    code = main(["kinematics", "fit", str(markers), "--skeleton", str(table), "--mapping", str(mapping),
+                 "--calibration", "none", "--out", str(tmp_path / "q.csv"), "--report", str(report), "--degrees"])
+    assert code == 0
+    data = json.loads(report.read_text())
+    assert data["markers_used"] == ["ELB", "WRI", "FIN"] and data["p95_residual"] < 1e-8
+    angles = np.loadtxt(tmp_path / "q.csv", delimiter=",", skiprows=1)[:, 1:]
+    np.testing.assert_allclose(angles, np.degrees(q.numpy()), atol=1e-5)
