@@ -340,8 +340,9 @@ class Session:
     def timing(self, timestamps: dict | None = None, tolerance: float = 0.5,
                progress: bool = False) -> dict[str, TimingReport]:
         """Per camera: dropped and duplicated frames, from ``timestamps`` ``{camera: (N,) seconds}``
-        (e.g. host capture times) or else from the containers' presentation times (every frame
-        is decoded: ``progress`` shows a bar per camera)."""
+        (e.g. host capture times) or else from the containers' presentation times (read from the
+        packets with PyAV when installed; otherwise every frame is decoded by OpenCV, and
+        ``progress`` shows a bar per camera)."""
         out = {}
         for spec in self.cameras:
             if timestamps is not None and spec.name not in timestamps:

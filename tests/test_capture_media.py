@@ -266,3 +266,17 @@ def test_truncated_and_bad_media_name_the_file(tmp_path):
     with pytest.raises(RuntimeError):
         write_media(tmp_path / "broken.mp4", failing(), FPS)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cam0.mkv", "junk.mp4"]  # nothing half-written
+
+
+def test_real_caliscope_videos_container_timestamps(shared_file):
+    """Real MPEG-4 files (caliscope's rig; PROVENANCE: 48 frames each, the container says 6 fps):
+    the packets' pts agree with OpenCV's decoded positions, and no frame is dropped."""
+    for k in range(4):
+        path = shared_file(f"caliscope_4cam_charuco/cam_{k}.mp4")
+        times = frame_times(path)
+        assert times.size == 48
+        np.testing.assert_allclose(np.diff(times), 1 / 6, atol=1e-9)
+        with VideoSource(path) as source:
+            assert source.fps == 6.0
+            np.testing.assert_allclose(source.timestamps(backend="opencv"), times - times[0], atol=1e-3)
+            assert check_timing(source.timestamps(), fps=source.fps).ok
