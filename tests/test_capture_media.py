@@ -73,10 +73,11 @@ def truth(name: str, reference: str = "cam0") -> float:
     return (STARTS[reference] - STARTS[name]) / RATE * FPS
 
 
-# Tolerance: 0.005 frames = 2 samples at 48 kHz (42 us). AAC is lossy and band-limited, but the
-# correlation peak of a broadband clap + chirp moves by well under a sample; FFmpeg drops the AAC
-# priming samples (edit list), and any residual shift is common to cameras encoded alike.
-TOLERANCE = 0.005
+# Tolerance: half a sample at 48 kHz (10 us, 0.00125 frames at 120 fps). AAC is lossy and
+# band-limited, but the parabola-refined correlation peak of a broadband clap + chirp moved by at
+# most 0.03 samples over four seeds; FFmpeg drops the AAC priming samples (edit list), and any
+# residual shift is common to cameras encoded alike. A whole-sample error would fail.
+TOLERANCE = 0.5 / RATE * FPS
 
 
 def test_aac_track_comes_back_where_it_was_rendered(tmp_path):
