@@ -96,6 +96,9 @@ def test_aac_track_comes_back_where_it_was_rendered(tmp_path):
     mono, _ = read_audio_track(stereo)
     assert abs(audio_delay(sound, mono, RATE, max_lag=0.05)) * RATE < 1.0
     assert np.std(mono) == pytest.approx(0.5 * np.std(samples), rel=0.05)
+    # QuickTime (GoPro HERO3+ .MOV, phones) alike
+    mov = record(tmp_path / "GOPR0002.MOV", sound, 0, 120, rng)
+    assert abs(audio_delay(sound, read_audio_track(mov)[0], RATE, max_lag=0.05)) * RATE < 1.0
     # PCM in Matroska (millisecond timestamps, 48 samples at 48 kHz): the samples themselves
     pcm = write_media(tmp_path / "pcm.mkv", camera_frames(120), FPS, audio=sound, codec="ffv1",
                       audio_codec="pcm_s16le")
