@@ -41,7 +41,7 @@ def reference_model() -> GPDM:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=100, help="new latent steps T")
-    parser.add_argument("--chains", type=int, default=4)
+    parser.add_argument("--chains", type=int, default=16, help="HMC chains, batched (16 cost about as much as 4)")
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--samples", type=int, default=200)
     parser.add_argument("--leapfrog", type=int, default=20, help="leapfrog steps per HMC transition")
