@@ -13,8 +13,8 @@ import time
 import warnings
 
 import numpy as np
-
 from _common import SHARED_DATA, emit, require
+
 from torch_gpdm import GPDM
 from torch_gpdm.fit import fit
 

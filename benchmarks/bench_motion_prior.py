@@ -11,8 +11,8 @@ import argparse
 import warnings
 
 import torch
-
 from _common import best_of, emit
+
 from torch_gpdm import GPDM
 from torch_gpdm.synthetic import synthetic_bat_flight
 

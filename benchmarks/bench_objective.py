@@ -7,8 +7,8 @@ import argparse
 import math
 
 import torch
-
 from _common import best_of, emit
+
 from torch_gpdm import GPDM
 
 

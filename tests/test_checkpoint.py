@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import reference_gpdm as ref
 import torch
 
-import reference_gpdm as ref
 from torch_gpdm import GPDM, CheckpointError
 from torch_gpdm.fit import fit
 
@@ -43,7 +43,7 @@ def test_round_trip_is_bit_identical(tmp_path, order, output, kernel):
     assert torch.equal(loaded.mean_trajectory(12), model.mean_trajectory(12))
     for a, b in zip(loaded.project(model.X.detach()), model.project(model.X.detach())):
         assert torch.equal(a, b)
-    sample = lambda m: m.simulate(8, samples=3, generator=torch.Generator().manual_seed(5))  # noqa: E731
+    sample = lambda m: m.simulate(8, samples=3, generator=torch.Generator().manual_seed(5))
     assert torch.equal(sample(loaded), sample(model))
     # the loaded model trains on: w closed form and gradients work, amp stays fixed
     loaded.neg_log_posterior().backward()

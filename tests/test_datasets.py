@@ -95,7 +95,7 @@ def _asf_bone_dof_counts(text: str) -> list[tuple[str, int]]:
     """(bone, number of dof) in :bonedata order, read with plain regexes (test-only parser)."""
     bonedata = text.split(":bonedata")[1].split(":hierarchy")[0]
     out = []
-    for block in re.findall(r"begin(.*?)\bend\b", bonedata, re.S):
+    for block in re.findall(r"begin(.*?)\bend\b", bonedata, re.DOTALL):
         name = re.search(r"name\s+(\S+)", block).group(1)
         dof = re.search(r"dof\s+([^\r\n]+)", block)
         out.append((name, len(dof.group(1).split()) if dof else 0))

@@ -14,10 +14,10 @@ import warnings
 
 import numpy as np
 import pytest
-import torch
-
 import reference_gpdm as ref
+import torch
 from conftest import require_file
+
 from torch_gpdm import GPDM, GPDMNumericalError, JitterWarning, NotPositiveDefiniteError
 from torch_gpdm.datasets import load_amc, load_bat_csv
 from torch_gpdm.fit import fit

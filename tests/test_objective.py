@@ -12,11 +12,11 @@ import math
 
 import numpy as np
 import pytest
+import reference_gpdm as ref
 import torch
+from conftest import require_file
 from torch.func import functional_call
 
-import reference_gpdm as ref
-from conftest import require_file
 from torch_gpdm import GPDM
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*constant data columns:UserWarning")
@@ -71,7 +71,7 @@ def test_package_reproduces_published_value(walk):
 # ------------------------------------------------------- package == numpy reference
 def _perturbed(walk, dynamics, kernel, seed):
     rng = np.random.default_rng(seed)
-    jiggle = lambda v: np.asarray(v, dtype=np.float64).ravel() * np.exp(0.3 * rng.standard_normal(np.size(v)))  # noqa: E731
+    jiggle = lambda v: np.asarray(v, dtype=np.float64).ravel() * np.exp(0.3 * rng.standard_normal(np.size(v)))
     theta = jiggle(walk["theta"])
     theta[1] = 1.0  # amplitude fixed as in the original; it is still free to differ in the value test below
     return {

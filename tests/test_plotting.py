@@ -21,7 +21,7 @@ from torch_gpdm.synthetic import synthetic_bat_flight
 STEPS, N_SAMPLES = 25, 3
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def fitted(q: int, split: bool = False):
     """A tiny fitted model (60 frames; two sequences of 30 when ``split``) and its history."""
     data = synthetic_bat_flight(n_frames=60, seed=1)

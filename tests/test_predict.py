@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import reference_gpdm as ref
 import torch
 
-import reference_gpdm as ref
 from torch_gpdm import GPDM
 from torch_gpdm.fit import fit
 from torch_gpdm.predict import MotionPrior
@@ -123,7 +123,7 @@ def test_mean_trajectory_matches_numpy_rollout(dynamics, kernel):
 
 def test_simulate_reproducible_and_seeded():
     model = model_of(problem((0, 1), 5))
-    draw = lambda seed, n=4: model.simulate(10, samples=n, generator=torch.Generator().manual_seed(seed))  # noqa: E731
+    draw = lambda seed, n=4: model.simulate(10, samples=n, generator=torch.Generator().manual_seed(seed))
     first, again, other = draw(7), draw(7), draw(8)
     assert first.shape == (4, 10, 3) and first.dtype == torch.float64
     assert torch.equal(first, again)

@@ -11,8 +11,8 @@ import warnings
 
 import pytest
 import torch
-
 from conftest import require_file
+
 from torch_gpdm import GPDM
 from torch_gpdm.datasets import load_amc, load_bat_csv
 from torch_gpdm.fit import fit

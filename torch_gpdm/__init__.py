@@ -3,7 +3,12 @@
 Trains on any ``(T, D)`` sequences; knows nothing of cameras or skeletons.
 """
 
-from .errors import CheckpointError, GPDMNumericalError, JitterWarning, NotPositiveDefiniteError
+from .errors import (
+    CheckpointError,
+    GPDMNumericalError,
+    JitterWarning,
+    NotPositiveDefiniteError,
+)
 from .hmc import HMC, run_hmc  # noqa: F401 - public API
 from .kernels import LinearKernel, LinearRBFKernel, RBFKernel
 from .model import GPDM, resolve_balance

@@ -83,7 +83,7 @@ class DynamicsIndex:
     starts: torch.Tensor
 
     @classmethod
-    def build(cls, lengths: list[int], order: int, device=None) -> "DynamicsIndex":
+    def build(cls, lengths: list[int], order: int, device=None) -> DynamicsIndex:
         current = []
         for start, length in zip(segment_starts(lengths), lengths):
             if length <= order:

@@ -78,7 +78,7 @@ def _backward(grad, needs, inputs, lin, gamma, amp, rbf):
 
 class _Gram(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, inputs, lin, gamma, amp, noise):  # noqa: D401 - autograd signature
+    def forward(ctx, inputs, lin, gamma, amp, noise):
         gram, rbf = _forward(inputs, lin, gamma, amp, noise)
         ctx.save_for_backward(inputs, lin, gamma, amp, rbf)
         return gram
@@ -93,7 +93,7 @@ class _Gram(torch.autograd.Function):
 
 class _DataTerm(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, inputs, lin, gamma, amp, noise, targets, what):  # noqa: D401
+    def forward(ctx, inputs, lin, gamma, amp, noise, targets, what):
         gram, rbf = _forward(inputs, lin, gamma, amp, noise)
         factor = safe_cholesky(gram, what=what)
         del gram

@@ -22,7 +22,13 @@ from .dynamics import (
     DynamicsSpec,
     segment_starts,
 )
-from .kernels import WANG_KERNEL_CODES, Kernel, RBFKernel, dynamics_kernel, dynamics_kernel_name
+from .kernels import (
+    WANG_KERNEL_CODES,
+    Kernel,
+    RBFKernel,
+    dynamics_kernel,
+    dynamics_kernel_name,
+)
 from .linalg import safe_cholesky
 
 #: kappa^2, the variance of the prior on each weight w_d
@@ -308,7 +314,7 @@ class GPDM(nn.Module):
         return save(self, path, metadata=metadata)
 
     @classmethod
-    def load(cls, path, *, map_location=None) -> "GPDM":
+    def load(cls, path, *, map_location=None) -> GPDM:
         """Read a checkpoint written by :meth:`save` (no arbitrary unpickling)."""
         from .checkpoint import load
 

@@ -50,7 +50,7 @@ def _balance(text: str):
     return "auto" if text == "auto" else float(text)
 
 
-def _load_data(args) -> "MotionData":  # noqa: F821 - documented type
+def _load_data(args) -> MotionData:  # noqa: F821 - documented type
     options = {}
     suffix = Path(args.data).suffix.lower()
     if suffix == ".amc":

@@ -24,17 +24,17 @@ def read_asf_dofs(path) -> dict[str, list[str]]:
     """
     path = _existing(path)
     text = path.read_text()
-    root = re.search(r"^\s*:root\b(.*?)^\s*:", text, re.S | re.M)
-    order = re.search(r"^\s*order\s+([^\n]+)", root.group(1), re.M) if root else None
+    root = re.search(r"^\s*:root\b(.*?)^\s*:", text, re.DOTALL | re.MULTILINE)
+    order = re.search(r"^\s*order\s+([^\n]+)", root.group(1), re.MULTILINE) if root else None
     dofs = {"root": [t.lower() for t in order.group(1).split()] if order else []}
-    bonedata = re.search(r"^\s*:bonedata\b(.*?)(^\s*:|\Z)", text, re.S | re.M)
+    bonedata = re.search(r"^\s*:bonedata\b(.*?)(^\s*:|\Z)", text, re.DOTALL | re.MULTILINE)
     if bonedata is None:
         raise ValueError(f"{path}: no :bonedata section; is this an ASF skeleton?")
-    for block in re.findall(r"^\s*begin\b(.*?)^\s*end\b", bonedata.group(1), re.S | re.M):
-        name = re.search(r"^\s*name\s+(\S+)", block, re.M)
+    for block in re.findall(r"^\s*begin\b(.*?)^\s*end\b", bonedata.group(1), re.DOTALL | re.MULTILINE):
+        name = re.search(r"^\s*name\s+(\S+)", block, re.MULTILINE)
         if name is None:
             raise ValueError(f"{path}: a :bonedata block has no name")
-        dof = re.search(r"^\s*dof\s+([^\n]+)", block, re.M)
+        dof = re.search(r"^\s*dof\s+([^\n]+)", block, re.MULTILINE)
         dofs[name.group(1)] = dof.group(1).split() if dof else []
     return dofs
 
