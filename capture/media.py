@@ -57,6 +57,13 @@ class MediaBackendMissing(CaptureError, ImportError):
     """PyAV, needed to read audio or container timestamps, is not installed."""
 
 
+def image_frame(path, frame) -> np.ndarray:
+    """``frame`` as a uint8 ``(H, W)`` gray or ``(H, W, 3)`` BGR array, or a ``ValueError`` naming ``path``."""
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8 or frame.ndim not in (2, 3) or (frame.ndim == 3 and frame.shape[2] != 3):
+        raise ValueError(f"{path}: frames must be uint8 (H, W) or (H, W, 3), got {frame.dtype} {frame.shape}")
+    return frame
+
 def _av(what: str):
     try:
         import av
@@ -316,9 +323,7 @@ def write_media(path, frames, fps: float, *, times=None, audio=None, audio_rate:
                 sound = container.add_stream(audio_codec, rate=int(audio_rate))
                 sound.layout = "mono" if audio.shape[1] == 1 else "stereo"
             for frame in frames:
-                frame = np.asarray(frame)
-                if frame.dtype != np.uint8 or frame.ndim not in (2, 3) or (frame.ndim == 3 and frame.shape[2] != 3):
-                    raise ValueError(f"{path}: frames must be uint8 (H, W) or (H, W, 3), got {frame.dtype} {frame.shape}")
+                frame = image_frame(path, frame)
                 if video is None:
                     shape = frame.shape
                     video = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1001),

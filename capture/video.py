@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from .errors import VideoError
+from .media import image_frame
 
 log = logging.getLogger(__name__)
 
@@ -116,9 +117,7 @@ def write_video(path, frames, fps: float, *, codec: str = "FFV1") -> Path:
     writer, shape, count = None, None, 0
     try:
         for frame in frames:
-            frame = np.asarray(frame)
-            if frame.dtype != np.uint8 or frame.ndim not in (2, 3) or (frame.ndim == 3 and frame.shape[2] != 3):
-                raise ValueError(f"{path}: frames must be uint8 (H, W) or (H, W, 3), got {frame.dtype} {frame.shape}")
+            frame = image_frame(path, frame)
             if writer is None:
                 shape = frame.shape
                 writer = cv2.VideoWriter(str(partial), cv2.VideoWriter_fourcc(*codec), float(fps),

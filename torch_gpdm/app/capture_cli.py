@@ -23,6 +23,8 @@ import sys
 import time
 from pathlib import Path
 
+from .arguments import frame_range
+
 log = logging.getLogger("torch_gpdm.capture")
 
 ACTIONS = ("record", "version", "power-on", "power-off", "start", "stop", "set-clock")
@@ -104,14 +106,6 @@ def cmd_sync(args) -> int:
     return 0
 
 
-def _frames(text: str | None):
-    if text is None:
-        return None
-    try:
-        start, stop = (int(part) if part else None for part in text.split(":"))
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"--frames takes START:STOP, got {text!r}") from error
-    return (start, stop)
 
 
 def _background(source, count: int):
@@ -274,7 +268,7 @@ def register(commands) -> None:
     offsets = sub.add_parser("offsets", help="camera offsets from a flash seen by all cameras, or from audio")
     offsets.add_argument("session", type=Path, help="session folder or manifest")
     offsets.add_argument("--method", choices=("flash", "audio"), default="flash", help="default flash")
-    offsets.add_argument("--flash", type=_frames, help="camera frames START:STOP to look for the flash in")
+    offsets.add_argument("--flash", type=frame_range, help="camera frames START:STOP to look for the flash in")
     offsets.add_argument("--audio", nargs="+", metavar="CAMERA=FILE",
                          help="audio per camera (WAV); default the videos' own tracks (PyAV: "
                               "pip install 'torch-gpdm[video]'; or an ffmpeg executable)")
@@ -298,7 +292,7 @@ def register(commands) -> None:
                         help="subtract the LoG of a per-camera median background (default) or nothing")
     detect.add_argument("--background-frames", type=int, default=25,
                         help="frames spread over the video for the median background (default 25)")
-    detect.add_argument("--frames", type=_frames, help="session frame range START:STOP")
+    detect.add_argument("--frames", type=frame_range, help="session frame range START:STOP")
     detect.add_argument("--every", type=int, default=1, help="every n-th frame set (default 1)")
     detect.add_argument("--cameras", nargs="+", help="only these cameras")
     detect.add_argument("--timing", action="store_true",

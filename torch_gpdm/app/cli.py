@@ -23,6 +23,7 @@ from ..files import write_csv, write_json
 from ..fit import SCHEDULES, fit
 from ..kernels import DYNAMICS_KERNELS
 from ..model import GPDM
+from .arguments import frame_range
 
 log = logging.getLogger("torch_gpdm.cli")
 
@@ -35,15 +36,6 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
-def _frames(text: str | None):
-    """``"100:400"`` -> ``(100, 400)``; ``None`` stays ``None``."""
-    if text is None:
-        return None
-    try:
-        start, stop = (int(part) if part else None for part in text.split(":"))
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"--frames takes START:STOP, got {text!r}") from error
-    return (start, stop)
 
 
 def _balance(text: str):
@@ -231,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit_parser.add_argument("--report", type=Path, help="JSON report to write")
     fit_parser.add_argument("--gaps", choices=("raise", "split", "interpolate"), default="raise",
                             help="what to do with NaN gaps (CSV/NPY; default raise)")
-    fit_parser.add_argument("--frames", type=_frames, help="frame range START:STOP (0-based)")
+    fit_parser.add_argument("--frames", type=frame_range, help="frame range START:STOP (0-based)")
     fit_parser.add_argument("--every", type=int, default=1, help="keep every n-th frame (default 1)")
     fit_parser.add_argument("--markers", nargs="+", help="bat CSV: markers to use (e.g. shdR elbR wstR)")
     fit_parser.add_argument("--columns", nargs="+", help="plain CSV: columns to use")

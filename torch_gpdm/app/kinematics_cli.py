@@ -8,19 +8,12 @@ built-in skeleton as TOML, JSON or URDF, as a starting point for one's own.
 
 from __future__ import annotations
 
-import argparse
 import logging
 from pathlib import Path
 
+from .arguments import frame_range
+
 log = logging.getLogger("torch_gpdm.cli.kinematics")
-
-
-def _frames(text: str):
-    try:
-        start, stop = (int(part) if part else None for part in text.split(":"))
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"--frames takes START:STOP, got {text!r}") from error
-    return start, stop
 
 
 def _skeleton(spec: str):
@@ -105,7 +98,7 @@ def register(commands) -> None:
     fit.add_argument("--calibration", choices=("none", "lengths", "constants"), default="constants",
                      help="calibrate segment lengths, or lengths then twists and marker offsets (default)")
     fit.add_argument("--smoothness", type=float, default=0.0, help="weight of the temporal smoothness pass")
-    fit.add_argument("--frames", type=_frames, help="frame range START:STOP (0-based rows)")
+    fit.add_argument("--frames", type=frame_range, help="frame range START:STOP (0-based rows)")
     fit.add_argument("--degrees", action="store_true", help="write revolute joints in degrees")
     fit.add_argument("--units", help="the marker file's length unit, for the report (e.g. cm; the files do not say)")
     fit.add_argument("--save-skeleton", type=Path, help="write the calibrated skeleton (.toml or .json)")
