@@ -25,9 +25,10 @@ from .dynamics import DynamicsIndex
 from .errors import GPDMNumericalError
 from .hmc import HMCResult, HMCState, run_hmc
 from .linalg import safe_cholesky
+from .reparam import InnovationWhitening
 
 LOG_2PI = math.log(2.0 * math.pi)
-PRECONDITIONERS = ("laplace", None)
+PRECONDITIONERS = ("laplace", "innovations", None)
 
 
 def require_dynamics(model, what: str = "trajectory sampling") -> None:
@@ -129,7 +130,24 @@ class TrajectoryTarget:
             raise ValueError(f"trajectories must be (..., T, q) = (..., {shape[0]}, {shape[1]}), "
                              f"got {tuple(trajectories.shape)}")
         batch = trajectories.shape[:-2]
-        x = trajectories.reshape(-1, *shape)
+        white, diagonal, ok = self._whiten(trajectories.reshape(-1, *shape))
+        logdet = self.train_logdet + 2.0 * torch.log(diagonal).sum(-1)
+        quad = self.train_quad + (white * white).sum((-2, -1))
+        value = self.constant - 0.5 * self.latent_dim * logdet - 0.5 * quad
+        value = torch.where(ok, value, torch.full_like(value, -math.inf))
+        return value.reshape(batch)
+
+    def innovations(self, trajectories: torch.Tensor) -> torch.Tensor:
+        """The standardised innovations ``eps (..., T, q)`` of ``trajectories (..., T, q)``: each new
+        dynamics output minus its GP mean given the training pairs and the new pairs before it, over
+        that conditional sd (see :mod:`torch_gpdm.reparam`); NaN for a chain that cannot be factored."""
+        shape = (self.steps, self.latent_dim)
+        white, _, ok = self._whiten(trajectories.reshape(-1, *shape))
+        white = torch.where(ok[:, None, None], white, torch.full_like(white, math.nan))
+        return white.reshape(trajectories.shape)
+
+    def _whiten(self, x: torch.Tensor):
+        """Whitened residuals ``(C, T, q)``, Schur-factor diagonal ``(C, T)`` and a success mask ``(C,)``."""
         chains = x.shape[0]
         states = torch.cat([self.start.expand(chains, *self.start.shape), x], dim=1)  # (C, order+T, q)
         inputs, outputs = self.new_index.pairs(states.transpose(0, 1), self.spec)  # (T, C, .)
@@ -140,14 +158,10 @@ class TrajectoryTarget:
         schur = self.kernel.cross(inputs, inputs) + self.noise * eye - solved.transpose(-1, -2) @ solved
         factor, info = torch.linalg.cholesky_ex(schur)
         ok = info == 0
-        factor = torch.where(ok[:, None, None], factor, eye)  # a failed chain gets -inf below
+        factor = torch.where(ok[:, None, None], factor, eye)  # a failed chain gets -inf / NaN
         residual = outputs - cross @ self.train_alpha  # (C, T, q)
         white = torch.linalg.solve_triangular(factor, residual, upper=False)
-        logdet = self.train_logdet + 2.0 * torch.log(factor.diagonal(dim1=-2, dim2=-1)).sum(-1)
-        quad = self.train_quad + (white * white).sum((-2, -1))
-        value = self.constant - 0.5 * self.latent_dim * logdet - 0.5 * quad
-        value = torch.where(ok, value, torch.full_like(value, -math.inf))
-        return value.reshape(batch)
+        return white, factor.diagonal(dim1=-2, dim2=-1), ok
 
 
 class LaplaceWhitening:
@@ -285,7 +299,10 @@ def sample_trajectories(
             (0: all chains start exactly at the mean prediction, as the original).
         precondition: ``"laplace"`` (default) runs HMC in coordinates whitened by the
             density's curvature at its mode (:class:`LaplaceWhitening`; the same target, mixing
-            much faster); ``None`` moves the latents themselves, as the original code did.
+            much faster); ``"innovations"`` in the GP's standardised innovations
+            (:class:`~torch_gpdm.reparam.InnovationWhitening`: an exact bijection in which the
+            target is a standard normal, so long trajectories mix); ``None`` moves the latents
+            themselves, as the original code did.
         generator: source of randomness (seed it for reproducibility).
         state: a previous ``result.state`` to continue that run (same model, steps, start).
         progress: show a progress bar.
@@ -312,6 +329,10 @@ def sample_trajectories(
         whitening = LaplaceWhitening(target, initial[0])
         density, initial = whitening, whitening.from_target(initial)
 
+    elif precondition == "innovations":
+        whitening = InnovationWhitening(target)
+        density, initial = whitening, whitening.from_target(initial)
+    if precondition is not None:
         def to_latents(z):
             return target.unflatten(whitening.to_target(z))
     if state is not None and tuple(state.position.shape) != tuple(initial.shape):
