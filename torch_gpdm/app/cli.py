@@ -33,6 +33,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "kinematics_cli",
     "sample_cli",
     "capture_cli",
+    "pipeline_cli",
 )
 
 
