@@ -93,6 +93,7 @@ class _Run:
         self.out, self.options = out, options
         self.cache = StageCache(out)
         self.upstream: str | None = None
+        self.dirty = False
         self.stages: dict[str, dict] = {}
 
     def stage(self, name: str, options: dict, inputs: dict[str, Path], work) -> dict:
@@ -100,12 +101,13 @@ class _Run:
         digests = {label: file_digest(path) for label, path in inputs.items()}
         key = stage_key(name, options, digests, self.upstream)
         started = time.perf_counter()
-        manifest = self.cache.lookup(name, key)
+        # once a stage has run, the ones after it run too: their inputs were just rewritten
+        manifest = None if self.dirty else self.cache.lookup(name, key)
         if manifest is not None:
             status = "cached"
             log.info("%s: cached (%s)", name, ", ".join(manifest["outputs"]))
         else:
-            status = "ran"
+            status, self.dirty = "ran", True
             self.cache.forget(name)
             log.info("%s: running", name)
             outputs, summary = work()

@@ -5,7 +5,8 @@ Every stage writes its outputs atomically (:mod:`torch_gpdm.files`) and only the
 its input files and the key of the stage before it. A rerun skips a stage whose manifest key
 matches and whose outputs all exist with the recorded hashes; anything else (a changed option or
 input, an earlier stage redone, an output deleted or edited, a crash before the manifest) reruns
-it. Because the manifest comes last, a stage killed midway is simply redone.
+it, and the pipeline then reruns every later stage too. Because the manifest comes last, a stage
+killed midway is simply redone.
 """
 
 from __future__ import annotations
