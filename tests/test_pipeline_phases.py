@@ -10,6 +10,7 @@ import pytest
 from torch_gpdm.app.pipeline_phases import (
     PHASE_NAMES,
     body_speed,
+    dominant_period,
     find_phases,
     phase_separation,
 )
@@ -83,3 +84,10 @@ def test_separation_of_two_gaussians_matches_the_analytic_bhattacharyya():
 def test_separation_with_one_phase_only():
     out = phase_separation(np.zeros((5, 2)), np.ones(5, int))
     assert out["separation"] is None and out["phases"]["accelerating"]["points"] == 5
+
+
+def test_dominant_period_of_a_wingbeat_on_a_trend():
+    n = np.arange(300)
+    speed = 40 + 0.1 * n + 6 * np.sin(2 * np.pi * n / 14.0 + 0.4)
+    assert dominant_period(speed) == pytest.approx(14, abs=1)
+    assert dominant_period(40 + 0.1 * n) is None  # a straight line does not oscillate

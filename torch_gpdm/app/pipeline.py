@@ -29,7 +29,13 @@ import torch
 
 from ..files import write_csv, write_json
 from .pipeline_cache import StageCache, file_digest, stage_key
-from .pipeline_phases import PHASE_NAMES, body_speed, find_phases, phase_separation
+from .pipeline_phases import (
+    PHASE_NAMES,
+    body_speed,
+    dominant_period,
+    find_phases,
+    phase_separation,
+)
 from .pipeline_sources import detect_and_triangulate, source_kind, synthetic_markers
 
 log = logging.getLogger("torch_gpdm.pipeline")
@@ -62,8 +68,8 @@ class PipelineOptions:
     balance: float | str = 1.0
     rounds: int = 100
     iterations: int = 10
-    phase_smoothing: float | None = None  # frames; default a 30th of the trial
-    phase_min_length: int | None = None  # frames; default a 10th of the trial
+    phase_smoothing: float | None = None  # frames; default half a wingbeat (the speed's period)
+    phase_min_length: int | None = None  # frames; default one wingbeat
     quick: bool = False
     progress: bool = False
     extra: dict = field(default_factory=dict)
@@ -278,8 +284,11 @@ def _phases_stage(run: _Run, markers_summary: dict) -> dict:
         filled = filled[rows[0]: rows[-1] + 1]
         speed = body_speed(filled, frame_rate)
         n = len(speed)
-        smoothing = opts.phase_smoothing if opts.phase_smoothing is not None else max(2.0, n / 30)
-        min_length = opts.phase_min_length if opts.phase_min_length is not None else max(3, n // 10)
+        wingbeat = dominant_period(speed)  # frames; None when the speed does not oscillate
+        smoothing = opts.phase_smoothing if opts.phase_smoothing is not None else \
+            (wingbeat / 2 if wingbeat else max(2.0, n / 30))
+        min_length = opts.phase_min_length if opts.phase_min_length is not None else \
+            (max(3, round(wingbeat)) if wingbeat else max(3, n // 10))
         phases = find_phases(speed, smoothing=smoothing, min_length=min_length)
         phase_frames = frames[rows[0]: rows[-1] + 1]
         write_csv(run.out / "phases.csv", ["frame", "speed", "smoothed_speed", "acceleration", "phase"],
@@ -292,6 +301,7 @@ def _phases_stage(run: _Run, markers_summary: dict) -> dict:
         latent_labels = np.array([label_of[f] for f in latents[on_manifold, 0].astype(int)])
         separation = phase_separation(latents[on_manifold, 1:], latent_labels)
         summary = {"speed_unit": "length unit/s" if frame_rate else "length unit/frame", "frame_rate": frame_rate,
+                   "wingbeat_frames": wingbeat,
                    "smoothing_frames": float(smoothing), "min_length_frames": int(min_length),
                    "speed": {"min": float(speed.min()), "median": float(np.median(speed)), "max": float(speed.max())},
                    **phases.as_dict(frame_rate), "manifold": separation}

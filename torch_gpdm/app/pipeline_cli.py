@@ -68,9 +68,9 @@ def register(commands) -> None:
     parser.add_argument("--rounds", type=int, default=100, help="GPDM fit rounds (default 100)")
     parser.add_argument("--iterations", type=int, default=10, help="L-BFGS iterations per round (default 10)")
     parser.add_argument("--phase-smoothing", type=float, help="Gaussian sigma of the speed, frames "
-                        "(default a 30th of the trial)")
+                        "(default half a wingbeat, found from the speed)")
     parser.add_argument("--phase-min-length", type=int, help="shortest flight phase, frames "
-                        "(default a 10th of the trial)")
+                        "(default one wingbeat)")
     parser.add_argument("--quick", action="store_true", help="a small fit (tests, CI; also when CI is set)")
     parser.add_argument("--progress", action="store_true", help="show progress bars")
     parser.set_defaults(run=cmd_pipeline)

@@ -6,7 +6,10 @@ acceleration is the central difference of the smoothed speed, and a frame is *ac
 that acceleration is positive and *coasting* (gliding at constant or falling speed) elsewhere.
 Runs shorter than ``min_length`` frames are then merged into their longer neighbour, shortest
 first, so that one phase is never split by a few noisy frames. This is the sign-of-acceleration
-rule; it needs no model of the change points and its only knobs are the two lengths.
+rule; it needs no model of the change points and its only knobs are the two lengths. By default
+both come from the data: the speed surges once per wingbeat, so :func:`dominant_period` (the first
+autocorrelation peak of the detrended speed) sets ``smoothing`` to half a wingbeat (which damps
+the wingbeat's own surge by a factor ~140) and ``min_length`` to one wingbeat.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PHASE_NAMES", "Phases", "body_speed", "find_phases", "phase_separation"]
+__all__ = ["PHASE_NAMES", "Phases", "body_speed", "dominant_period", "find_phases", "phase_separation"]
 
 #: label 0 and 1 of :attr:`Phases.labels`
 PHASE_NAMES = ("coasting", "accelerating")
@@ -61,6 +64,31 @@ def body_speed(positions, frame_rate: float | None = None) -> np.ndarray:
         raise ValueError("body positions hold NaN or inf; fill or drop those frames first")
     velocity = np.gradient(positions, axis=0)
     return np.linalg.norm(velocity, axis=1) * (frame_rate if frame_rate else 1.0)
+
+
+def dominant_period(signal, *, min_period: int = 3) -> float | None:
+    """The period (frames) of the strongest oscillation of ``signal (T,)``: the lag of the first
+    autocorrelation peak after its first zero crossing that reaches 80 % of the highest peak
+    (lags up to ``T / 2``, a straight line taken out first); ``None`` when there is no peak."""
+    x = np.asarray(signal, dtype=np.float64)
+    if x.ndim != 1 or x.size < 4 * min_period:
+        return None
+    t = np.arange(x.size)
+    x = x - np.polyval(np.polyfit(t, x, 1), t)
+    if not np.any(x):
+        return None
+    lags = x.size // 2
+    acf = np.array([x[: x.size - k] @ x[k:] / (x.size - k) for k in range(lags + 1)]) / (x @ x / x.size)
+    below = np.flatnonzero(acf < 0)
+    if below.size == 0:
+        return None
+    start = max(int(below[0]), min_period)
+    peaks = [k for k in range(start, lags) if acf[k] >= acf[k - 1] and acf[k] > acf[k + 1] and acf[k] > 0]
+    if not peaks:
+        return None
+    # multiples of the period peak about as high: take the first peak near the highest one
+    highest = max(acf[k] for k in peaks)
+    return float(next(k for k in peaks if acf[k] >= 0.8 * highest))
 
 
 def _gaussian_smooth(values: np.ndarray, sigma: float) -> np.ndarray:
