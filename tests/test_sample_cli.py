@@ -53,6 +53,10 @@ def test_sample_writes_samples_diagnostics_and_figure(checkpoint, tmp_path, caps
     plain = tmp_path / "plain"
     assert main(argv[:-4] + ["--out", str(plain), "--precondition", "none"]) == 0
     assert json.loads((plain / "diagnostics.json").read_text())["precondition"] == "none"
+    innovations = tmp_path / "innovations"
+    assert main(argv[:-4] + ["--out", str(innovations), "--precondition", "innovations"]) == 0
+    report = json.loads((innovations / "diagnostics.json").read_text())
+    assert report["precondition"] == "innovations" and 0.0 < report["acceptance"] <= 1.0
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):

@@ -86,9 +86,10 @@ def register(commands) -> None:
     parser.add_argument("--adapt", choices=("dual_averaging", "band"), default="dual_averaging",
                         help="step-size rule: dual averaging to 0.8, or the original's 0.6-0.9 band")
     parser.add_argument("--adapt-mass", action="store_true", help="adapt a diagonal mass matrix in warm-up")
-    parser.add_argument("--precondition", choices=("laplace", "none"), default="laplace",
-                        help="sample in coordinates whitened at the mode (default), or move the latents "
-                             "themselves as the original code did")
+    parser.add_argument("--precondition", choices=("laplace", "innovations", "none"), default="laplace",
+                        help="sample in coordinates whitened at the mode (default), in the GP's standardised "
+                             "innovations (exact; mixes on long trajectories, use a short --leapfrog such as 3), "
+                             "or move the latents themselves as the original code did")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
     parser.set_defaults(run=cmd_sample)
