@@ -45,3 +45,17 @@ def test_a_session_without_calibration_is_named(session, tmp_path):
         (bare / video.name).write_bytes(video.read_bytes())
     with pytest.raises(ValueError, match="calibration"):
         run_pipeline(bare, tmp_path / "out", PipelineOptions(quick=True))
+
+
+def test_an_output_folder_inside_the_session_does_not_defeat_the_cache(session, monkeypatch):
+    _, folder = session
+    out = folder / "pipeline_out"
+    with pytest.raises(ValueError, match="marker map"):
+        run_pipeline(folder, out, PipelineOptions(quick=True))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the markers stage ran again")
+
+    monkeypatch.setattr("torch_gpdm.app.pipeline.detect_and_triangulate", refuse)
+    with pytest.raises(ValueError, match="marker map"):
+        run_pipeline(folder, out, PipelineOptions(quick=True))

@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +72,6 @@ class PipelineOptions:
     phase_min_length: int | None = None  # frames; default one wingbeat
     quick: bool = False
     progress: bool = False
-    extra: dict = field(default_factory=dict)
 
     def effective(self) -> PipelineOptions:
         """The options after ``quick`` (a small, fast fit for tests and CI)."""
@@ -104,7 +103,7 @@ class _Run:
 
     def stage(self, name: str, options: dict, inputs: dict[str, Path], work) -> dict:
         """Run ``work() -> (outputs, summary)`` unless its manifest is current; the summary."""
-        digests = {label: file_digest(path) for label, path in inputs.items()}
+        digests = {label: file_digest(path, exclude=self.out) for label, path in inputs.items()}
         key = stage_key(name, options, digests, self.upstream)
         started = time.perf_counter()
         # once a stage has run, the ones after it run too: their inputs were just rewritten
@@ -382,7 +381,7 @@ def run_pipeline(source, out, options: PipelineOptions | None = None) -> dict:
         if bar is not None:
             bar.close()
     report = {"source": str(source), "kind": kind, "out": str(out), "seconds": time.perf_counter() - started,
-              "options": {k: v for k, v in asdict(options).items() if k not in ("progress", "extra")},
+              "options": {k: v for k, v in asdict(options).items() if k != "progress"},
               "stages": run.stages}
     write_json(out / "report.json", report)
     return report

@@ -22,11 +22,14 @@ __all__ = ["StageCache", "file_digest", "stage_key"]
 _CHUNK = 1 << 20
 
 
-def file_digest(path) -> str:
-    """SHA-256 of a file's bytes, or of a folder's files (names and bytes, sorted by name)."""
+def file_digest(path, *, exclude=None) -> str:
+    """SHA-256 of a file's bytes, or of a folder's files (names and bytes, sorted by name),
+    leaving out the folder ``exclude`` (the pipeline's own output when it lies inside)."""
     path = Path(path)
     digest = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    skip = None if exclude is None else Path(exclude).resolve()
+    files = [path] if path.is_file() else sorted(
+        p for p in path.rglob("*") if p.is_file() and (skip is None or skip not in p.resolve().parents))
     for item in files:
         if path.is_dir():
             digest.update(str(item.relative_to(path)).encode() + b"\0")
