@@ -69,6 +69,8 @@ def test_synthetic_speed_and_phases_match_the_generator(synthetic_run):
     assert np.median(np.abs(speed[1:-1] - truth[1:-1]) / truth[1:-1]) < 0.03
     # thrust stops winning where the true speed peaks: that is where acceleration turns to coasting
     phases = report["stages"]["phases"]
+    # the wingbeat (from the fitted joint angles) against the generator's mean flapping frequency
+    assert phases["wingbeat_frames"] == pytest.approx(120.0 / np.mean(flight.meta["wingbeat_hz"]), abs=1.0)
     assert [s["phase"] for s in phases["segments"]] == ["accelerating", "coasting"]
     assert abs(phases["change_points"][0] - int(np.argmax(truth))) <= 4
     manifold = phases["manifold"]

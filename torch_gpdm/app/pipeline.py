@@ -266,6 +266,20 @@ def _frame_rate(run: _Run, markers_summary: dict) -> float | None:
     return None if rate is None else float(rate) / run.options.every
 
 
+def _wingbeat(names: list[str], values: np.ndarray, channels: list[str], speed: np.ndarray) -> float | None:
+    """Wingbeat period (frames): of the joint angles' first principal component, which the
+    flapping dominates, else of the speed; ``None`` when neither oscillates."""
+    angles = values[:, [names.index(c) for c in channels]]
+    angles = angles[np.isfinite(angles).all(1)]
+    if len(angles) >= 12:
+        centred = (angles - angles.mean(0)) / np.maximum(angles.std(0), 1e-12)
+        _, _, vt = np.linalg.svd(centred, full_matrices=False)
+        period = dominant_period(centred @ vt[0])
+        if period is not None:
+            return period
+    return dominant_period(speed)
+
+
 def _phases_stage(run: _Run, markers_summary: dict) -> dict:
     opts = run.options
     frame_rate = _frame_rate(run, markers_summary)
@@ -283,7 +297,7 @@ def _phases_stage(run: _Run, markers_summary: dict) -> dict:
         filled = filled[rows[0]: rows[-1] + 1]
         speed = body_speed(filled, frame_rate)
         n = len(speed)
-        wingbeat = dominant_period(speed)  # frames; None when the speed does not oscillate
+        wingbeat = _wingbeat(names, values[rows[0]: rows[-1] + 1], run.stages["gpdm"]["channels"], speed)
         smoothing = opts.phase_smoothing if opts.phase_smoothing is not None else \
             (wingbeat / 2 if wingbeat else max(2.0, n / 30))
         min_length = opts.phase_min_length if opts.phase_min_length is not None else \

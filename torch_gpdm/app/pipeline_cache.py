@@ -41,8 +41,10 @@ def file_digest(path, *, exclude=None) -> str:
 
 def stage_key(stage: str, options: dict, inputs: dict[str, str], upstream: str | None) -> str:
     """The key a stage's manifest must hold for its outputs to be reused."""
-    text = json.dumps({"stage": stage, "options": options, "inputs": inputs, "upstream": upstream},
-                      sort_keys=True, default=str)
+    from .. import __version__  # a new release may compute a stage differently
+
+    text = json.dumps({"stage": stage, "options": options, "inputs": inputs, "upstream": upstream,
+                       "version": __version__}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
