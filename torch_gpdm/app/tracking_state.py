@@ -36,7 +36,8 @@ class TrackerSettings:
         rotation_acceleration: std of the base rotation's change of angular velocity per frame.
         latent_noise_scale: multiplies the GPDM's one-step variance (1: the model as trained).
         gate_probability: a marker outside this probability ellipsoid of its prediction is
-            treated as an outlier (not used), and the gate for the next frame's detections.
+            treated as an outlier (not used), and the gate for the next frame's detections;
+            ``1.0``: no gate (every marker is used; ``in_gate`` accepts everything).
         initial_velocity: std of the base velocity at the first frame (data units / frame).
         initial_latent: std of the latent state at the first frame, as a fraction of the
             spread of the training latents.
@@ -56,13 +57,13 @@ class TrackerSettings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"TrackerSettings.{name} must be a positive number, got {value!r}")
-        if not 0.0 < self.gate_probability < 1.0:
-            raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability!r}")
+        if not 0.0 < self.gate_probability <= 1.0:
+            raise ValueError(f"gate_probability must be in (0, 1], got {self.gate_probability!r}")
 
     @property
     def gate(self) -> float:
         """Squared Mahalanobis distance of the gate for one 3-D marker."""
-        return float(chi2.ppf(self.gate_probability, 3))
+        return math.inf if self.gate_probability == 1.0 else float(chi2.ppf(self.gate_probability, 3))
 
 
 @dataclass(frozen=True)
