@@ -176,6 +176,9 @@ def test_csv_without_torso_markers_is_refused(synthetic_run, tmp_path):
     with pytest.raises(ValueError, match="torso point"):
         run_pipeline(csv, tmp_path / "out", _options())
     assert _no_temporaries(tmp_path / "out") == []
+    failed = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert failed["failed"]["stage"] == "joints" and "torso point" in failed["failed"]["error"]
+    assert failed["stages"]["markers"]["status"] == "ran"
     unknown = _write_markers(tmp_path / "foreign.csv", ["a", "b"], np.zeros((5, 2, 3)))
     with pytest.raises(ValueError, match="maps to a point"):
         run_pipeline(unknown, tmp_path / "out2", _options())

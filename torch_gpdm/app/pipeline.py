@@ -384,18 +384,27 @@ def run_pipeline(source, out, options: PipelineOptions | None = None) -> dict:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(STAGES), desc="pipeline", unit="stage")
+    failed = None
     try:
         for name, step in zip(STAGES, steps):
             if bar is not None:
                 bar.set_postfix_str(name)
-            step()
+            try:
+                step()
+            except Exception as error:
+                failed = {"stage": name, "error": f"{type(error).__name__}: {error}"}
+                run.stages[name] = {"status": "failed", "error": failed["error"]}
+                raise
             if bar is not None:
                 bar.update()
     finally:
         if bar is not None:
             bar.close()
-    report = {"source": str(source), "kind": kind, "out": str(out), "seconds": time.perf_counter() - started,
-              "options": {k: v for k, v in asdict(options).items() if k != "progress"},
-              "stages": run.stages}
+        # the report of this run, also when a stage failed (an interrupt leaves the last one)
+        report = {"source": str(source), "kind": kind, "out": str(out), "seconds": time.perf_counter() - started,
+                  "options": {k: v for k, v in asdict(options).items() if k != "progress"},
+                  "stages": run.stages, "failed": failed}
+        if failed is not None:
+            write_json(out / "report.json", report)
     write_json(out / "report.json", report)
     return report
