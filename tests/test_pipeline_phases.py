@@ -13,6 +13,7 @@ from torch_gpdm.app.pipeline_phases import (
     dominant_period,
     find_phases,
     phase_separation,
+    wingbeat_period,
 )
 
 
@@ -91,3 +92,16 @@ def test_dominant_period_of_a_wingbeat_on_a_trend():
     speed = 40 + 0.1 * n + 6 * np.sin(2 * np.pi * n / 14.0 + 0.4)
     assert dominant_period(speed) == pytest.approx(14, abs=1)
     assert dominant_period(40 + 0.1 * n) is None  # a straight line does not oscillate
+
+
+def test_wingbeat_period_of_a_flapping_tip_on_a_flying_body():
+    n = np.arange(200)
+    body = np.stack([3.0 * n, 0.2 * n, np.zeros(200)], 1)  # the flight path: not a wingbeat
+    offsets = np.array([[0.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 8.0, 0.0]])
+    positions = body[:, None] + offsets[None]
+    positions[:, 3, 2] += 5.0 * np.sin(2 * np.pi * n / 15.0)  # the tip flaps with a 15-frame period
+    positions[:, 2, 2] += 0.5 * np.sin(2 * np.pi * n / 6.0)
+    positions[::7, 3] = np.nan  # gaps are bridged
+    marker, period = wingbeat_period(positions)
+    assert marker == 3 and period == pytest.approx(15, abs=1)
+    assert wingbeat_period(body[:, None] + offsets[None])[1] is None  # rigid: nothing flaps

@@ -35,6 +35,7 @@ from .pipeline_phases import (
     dominant_period,
     find_phases,
     phase_separation,
+    wingbeat_period,
 )
 from .pipeline_sources import detect_and_triangulate, source_kind, synthetic_markers
 
@@ -266,20 +267,6 @@ def _frame_rate(run: _Run, markers_summary: dict) -> float | None:
     return None if rate is None else float(rate) / run.options.every
 
 
-def _wingbeat(names: list[str], values: np.ndarray, channels: list[str], speed: np.ndarray) -> float | None:
-    """Wingbeat period (frames): of the joint angles' first principal component, which the
-    flapping dominates, else of the speed; ``None`` when neither oscillates."""
-    angles = values[:, [names.index(c) for c in channels]]
-    angles = angles[np.isfinite(angles).all(1)]
-    if len(angles) >= 12:
-        centred = (angles - angles.mean(0)) / np.maximum(angles.std(0), 1e-12)
-        _, _, vt = np.linalg.svd(centred, full_matrices=False)
-        period = dominant_period(centred @ vt[0])
-        if period is not None:
-            return period
-    return dominant_period(speed)
-
-
 def _phases_stage(run: _Run, markers_summary: dict) -> dict:
     opts = run.options
     frame_rate = _frame_rate(run, markers_summary)
@@ -297,7 +284,11 @@ def _phases_stage(run: _Run, markers_summary: dict) -> dict:
         filled = filled[rows[0]: rows[-1] + 1]
         speed = body_speed(filled, frame_rate)
         n = len(speed)
-        wingbeat = _wingbeat(names, values[rows[0]: rows[-1] + 1], run.stages["gpdm"]["channels"], speed)
+        from kinematics.markers import read_marker_csv
+
+        markers = read_marker_csv(run.out / "markers.csv")
+        flapping, wingbeat = wingbeat_period(markers.positions[rows[0]: rows[-1] + 1])
+        wingbeat = wingbeat or dominant_period(speed)  # no flapping marker: the speed's own surge
         smoothing = opts.phase_smoothing if opts.phase_smoothing is not None else \
             (wingbeat / 2 if wingbeat else max(2.0, n / 30))
         min_length = opts.phase_min_length if opts.phase_min_length is not None else \
@@ -314,7 +305,7 @@ def _phases_stage(run: _Run, markers_summary: dict) -> dict:
         latent_labels = np.array([label_of[f] for f in latents[on_manifold, 0].astype(int)])
         separation = phase_separation(latents[on_manifold, 1:], latent_labels)
         summary = {"speed_unit": "length unit/s" if frame_rate else "length unit/frame", "frame_rate": frame_rate,
-                   "wingbeat_frames": wingbeat,
+                   "wingbeat_frames": wingbeat, "wingbeat_marker": markers.names[flapping],
                    "smoothing_frames": float(smoothing), "min_length_frames": int(min_length),
                    "speed": {"min": float(speed.min()), "median": float(np.median(speed)), "max": float(speed.max())},
                    **phases.as_dict(frame_rate), "manifold": separation}

@@ -7,9 +7,10 @@ that acceleration is positive and *coasting* (gliding at constant or falling spe
 Runs shorter than ``min_length`` frames are then merged into their longer neighbour, shortest
 first, so that one phase is never split by a few noisy frames. This is the sign-of-acceleration
 rule; it needs no model of the change points and its only knobs are the two lengths. By default
-both come from the data: the speed surges once per wingbeat, so :func:`dominant_period` (the first
-autocorrelation peak of the detrended speed) sets ``smoothing`` to half a wingbeat (which damps
-the wingbeat's own surge by a factor ~140) and ``min_length`` to one wingbeat.
+both come from the data: the speed surges once per wingbeat, so the wingbeat period
+(:func:`wingbeat_period`: the period of the marker that moves most relative to the others, a
+wingtip) sets ``smoothing`` to half a wingbeat (which damps the wingbeat's own surge by a factor
+~140) and ``min_length`` to one wingbeat.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PHASE_NAMES", "Phases", "body_speed", "dominant_period", "find_phases", "phase_separation"]
+__all__ = ["PHASE_NAMES", "Phases", "body_speed", "dominant_period", "find_phases", "phase_separation",
+           "wingbeat_period"]
 
 #: label 0 and 1 of :attr:`Phases.labels`
 PHASE_NAMES = ("coasting", "accelerating")
@@ -89,6 +91,33 @@ def dominant_period(signal, *, min_period: int = 3) -> float | None:
     # multiples of the period peak about as high: take the first peak near the highest one
     highest = max(acf[k] for k in peaks)
     return float(next(k for k in peaks if acf[k] >= 0.8 * highest))
+
+
+def wingbeat_period(positions, *, min_seen: float = 0.8) -> tuple[int, float | None]:
+    """``(marker, period in frames)`` of the flapping in ``positions (T, M, 3)`` (NaN gaps).
+
+    Each marker is taken relative to the frame's marker centroid, which removes the flight path;
+    the marker seen in at least ``min_seen`` of the frames that then moves most (a wingtip) is
+    bridged over its gaps and its motion along its main direction goes to :func:`dominant_period`.
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    if positions.ndim != 3 or positions.shape[2] != 3:
+        raise ValueError(f"positions must be (T, M, 3), got shape {positions.shape}")
+    seen = np.isfinite(positions).all(-1)
+    counts = seen.sum(1, keepdims=True)
+    centroid = np.where(seen[..., None], positions, 0.0).sum(1, keepdims=True) / np.maximum(counts, 1)[..., None]
+    relative = positions - centroid
+    spread = [float(np.var(relative[seen[:, m], m], axis=0).sum()) if seen[:, m].mean() >= min_seen else -1.0
+              for m in range(positions.shape[1])]
+    marker = int(np.argmax(spread))
+    if spread[marker] <= 1e-12 * (1.0 + float(np.nanmean(relative ** 2))):  # rigid: nothing flaps
+        return marker, None
+    t = np.arange(len(positions))
+    ok = seen[:, marker]
+    path = np.stack([np.interp(t, t[ok], relative[ok, marker, k]) for k in range(3)], 1)
+    path -= path.mean(0)
+    main = np.linalg.svd(path, full_matrices=False)[2][0]
+    return marker, dominant_period(path @ main)
 
 
 def _gaussian_smooth(values: np.ndarray, sigma: float) -> np.ndarray:
