@@ -1,5 +1,5 @@
 """One-step marker prediction on real bat flights: the GPDM motion prior (in the unscented
-tracker) against random walk, constant velocity, constant acceleration and PCA + linear
+tracker, plain and with the iterated update) against random walk, constant velocity, constant acceleration and PCA + linear
 dynamics; and (``--gaps``) gap filling against linear and spline interpolation.
 
 Data: the Cynopterus trials of ``../shared/data/bat_brown_aeml_kinematics`` (about 1 kHz,
@@ -133,7 +133,7 @@ def summary(values: np.ndarray) -> dict:
 
 def gap_filling(model, fitted, markers, settings, fraction, generator):
     """Hide ``fraction`` of the visible markers (never the first frame's), track, and compare the
-    tracker's filtered markers at the hidden entries with linear and cubic-spline interpolation of
+    tracker's (``iekf``) filtered markers at the hidden entries with linear and cubic-spline interpolation of
     each marker's remaining samples (errors in cm)."""
     seen = torch.isfinite(markers).all(-1)
     hide = seen & (torch.rand(seen.shape, generator=generator) < fraction)
@@ -142,9 +142,8 @@ def gap_filling(model, fitted, markers, settings, fraction, generator):
     observed[hide] = float("nan")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        result = track(observed, model, fitted.tree, fitted.fit.point_names, settings=settings,
-                       fixed_angles=fitted.tree.zero(dtype=torch.float64))
-    out = {"tracker": errors(result.markers, markers, hide)}
+        result = track(observed, model, fitted.tree, fitted.fit.point_names, method="iekf", settings=settings)
+    out = {"tracker_iekf": errors(result.markers, markers, hide)}
     frames = np.arange(markers.shape[0])
     for kind in ("linear", "spline"):
         filled = observed.numpy().copy()
@@ -210,25 +209,31 @@ def main() -> None:
     for number in list(args.test) + list(loaded):
         in_sample = number in loaded
         fitted, angles, markers = loaded[number] if in_sample else load_trial(number, args.step)
-        began = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            result = track(markers, model, fitted.tree, fitted.fit.point_names, settings=settings,
-                           fixed_angles=fitted.tree.zero(dtype=torch.float64))
-        seconds = time.perf_counter() - began
+        results, seconds = {}, {}
+        for method in ("ukf", "iekf"):
+            began = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                results[method] = track(markers, model, fitted.tree, fitted.fit.point_names, method=method,
+                                        settings=settings)
+            seconds[method] = time.perf_counter() - began
         seen = torch.isfinite(markers).all(-1)
         scored = seen.clone()
         scored[:3] = False
         for lag in (1, 2, 3):
             scored[lag:] &= seen[:-lag]
-        predictions = {"gpdm_prior": result.predicted, **marker_baselines(markers),
+        predictions = {"gpdm_prior_ukf": results["ukf"].predicted, "gpdm_prior_iekf": results["iekf"].predicted,
+                       **marker_baselines(markers),
                        "pca_linear": pca_prediction(pca, fitted, angles, joints, reference)}
         for method, predicted in predictions.items():
             values = errors(predicted, markers, scored)
             if not in_sample:
                 pooled.setdefault(method, []).append(values)
-            extra = {"tracker_seconds": round(seconds, 3), "coasted": int(result.coasted.sum()),
-                     "gated_out": int(result.rejected.sum())} if method == "gpdm_prior" else {}
+            kind = method.removeprefix("gpdm_prior_")
+            extra = {"tracker_seconds": round(seconds[kind], 3), "coasted": int(results[kind].coasted.sum()),
+                     "gated_out": int(results[kind].rejected.sum()),
+                     "filtered_median_cm": float((results[kind].markers - markers).norm(dim=-1)[seen].median())
+                     } if kind in results else {}
             emit(NAME, trial=number, in_sample=in_sample, method=method, frames=int(markers.shape[0]), markers=int(markers.shape[1]),
                  **summary(values), **extra)
         if args.gaps > 0 and not in_sample:
@@ -246,9 +251,10 @@ def main() -> None:
     for method, parts in gaps.items():
         emit(NAME, stage="gap_filling_summary", method=method, trials=args.test, hidden_fraction=args.gaps,
              **summary(np.concatenate(parts)))
-    ratio = medians["gpdm_prior"] / medians["constant_acceleration"]
-    emit(NAME, stage="target", gpdm_over_constant_acceleration=round(ratio, 3), target=0.5, met=bool(ratio <= 0.5),
-         seconds=round(time.perf_counter() - started, 1), contended=True)
+    ratios = {kind: round(medians[f"gpdm_prior_{kind}"] / medians["constant_acceleration"], 3)
+              for kind in ("ukf", "iekf")}
+    emit(NAME, stage="target", gpdm_over_constant_acceleration=ratios, target=0.5,
+         met=bool(min(ratios.values()) <= 0.5), seconds=round(time.perf_counter() - started, 1), contended=True)
 
 
 if __name__ == "__main__":

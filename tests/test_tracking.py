@@ -92,6 +92,25 @@ def test_unscented_tracker_beats_the_measurement_noise(flight):
     assert torch.linalg.eigvalsh(result.covariances).min() > 0
 
 
+def test_iterated_tracker_beats_the_measurement_noise(flight):
+    result = track(flight["observed"][:15], flight["model"], flight["tree"], flight["points"], method="iekf",
+                   settings=flight["settings"])
+    assert _rms(result.markers, flight["truth"][:15]) < BOUND
+    assert _inside_gate(result, flight["truth"][:15]) > 0.95
+
+
+def test_autograd_measurement_jacobian_matches_finite_differences(flight):
+    measurement = MarkerMeasurement(flight["model"], flight["tree"], flight["points"])
+    latent = flight["model"].X.detach()[5] + 0.01
+    pose = torch.tensor([0.5, -1.0, 2.0, 0.1, -0.2, 0.3], dtype=torch.float64)
+    # the autograd path computes what the batched (no-grad) path computes
+    torch.testing.assert_close(measurement(pose, latent, differentiable=True), measurement(pose, latent),
+                               rtol=0, atol=1e-10)
+    state = torch.cat([pose, latent]).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda s: measurement(s[:6], s[6:], differentiable=True), (state,),
+                                    eps=1e-6, atol=1e-5)
+
+
 def test_particle_tracker_beats_the_measurement_noise(flight):
     result = track(flight["observed"][:15], flight["model"], flight["tree"], flight["points"], method="particle",
                    settings=flight["settings"], particles=500, seed=3)
@@ -174,6 +193,8 @@ def test_bad_marker_input_gets_clear_messages(flight):
     bad[3, 2, 1] = float("inf")
     with pytest.raises(ValueError, match=r"inf"):
         track(bad, *args)
+    with pytest.raises(ValueError, match=r"gate_probability must be in"):
+        TrackerSettings(gate_probability=1.5)
     with pytest.raises(ValueError, match=r"method must be one of"):
         track(flight["observed"], *args, method="kalman")
     with pytest.raises(ValueError, match=r"no point named"):

@@ -3,7 +3,8 @@
 State: the base body pose (6 DOF, constant velocity) and the GPDM's latent state (with its
 predecessor for second-order models), propagated with the model's one-step motion prior.
 Measurement: the markers predicted through the GPDM's latent -> joint map and the skeleton's
-DH forward kinematics (:mod:`.tracking_measure`). Filters: unscented Kalman and particle
+DH forward kinematics (:mod:`.tracking_measure`). Filters: unscented Kalman (optionally with
+an iterated extended-Kalman update, Jacobians by autograd) and particle
 (:mod:`.tracking_filters`), both tolerant of missing markers (NaN) and of frames with none
 (coasted on the prior, flagged in ``result.coasted`` and warned about). Each frame's result
 carries the markers predicted for it from the frames before, with covariance and a gate
@@ -22,14 +23,14 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..model import GPDM
-from .tracking_filters import ParticleTracker, UnscentedTracker
+from .tracking_filters import IteratedTracker, ParticleTracker, UnscentedTracker
 from .tracking_measure import MarkerMeasurement
 from .tracking_state import TrackerSettings, TrackResult
 
-__all__ = ["METHODS", "MarkerMeasurement", "ParticleTracker", "TrackResult", "TrackerSettings",
+__all__ = ["METHODS", "IteratedTracker", "MarkerMeasurement", "ParticleTracker", "TrackResult", "TrackerSettings",
            "UnscentedTracker", "load_prior", "track"]
 
-METHODS = ("ukf", "particle")
+METHODS = ("ukf", "iekf", "particle")
 
 
 def load_prior(path, tree, *, map_location=None) -> GPDM:
@@ -55,7 +56,8 @@ def track(markers, model: GPDM, tree, points: Sequence[str], *, method: str = "u
     """Track ``markers (T, M, 3)`` on the skeleton points ``points`` (``M``) with ``model`` as prior.
 
     Args:
-        method: ``"ukf"`` (unscented Kalman) or ``"particle"``.
+        method: ``"ukf"`` (unscented Kalman), ``"iekf"`` (unscented prediction, iterated
+            extended-Kalman update with autograd Jacobians) or ``"particle"``.
         settings: noise levels and gate (:class:`TrackerSettings`).
         joint_names, fixed_angles: see :class:`MarkerMeasurement`.
         particles, seed: for the particle filter.
@@ -65,6 +67,8 @@ def track(markers, model: GPDM, tree, points: Sequence[str], *, method: str = "u
     measurement = MarkerMeasurement(model, tree, points, joint_names=joint_names, fixed_angles=fixed_angles)
     if method == "ukf":
         tracker = UnscentedTracker(measurement, model, settings)
+    elif method == "iekf":
+        tracker = IteratedTracker(measurement, model, settings)
     else:
         tracker = ParticleTracker(measurement, model, settings, particles=particles, seed=seed)
     return tracker.track(markers, progress=progress)

@@ -1,4 +1,5 @@
-"""Two filters over base pose + GPDM latent state: unscented Kalman and particle.
+"""Filters over base pose + GPDM latent state: unscented Kalman (plain, or with an iterated
+extended-Kalman update whose Jacobians come from autograd) and particle.
 
 Both run the same loop per frame: predict the state with the motion prior, predict the markers
 (mean and covariance: the gate), drop markers that are missing (NaN) or outside the gate, and
@@ -31,7 +32,7 @@ from .tracking_state import (
     visible_markers,
 )
 
-__all__ = ["ParticleTracker", "UnscentedTracker"]
+__all__ = ["IteratedTracker", "ParticleTracker", "UnscentedTracker"]
 
 log = logging.getLogger(__name__)
 
@@ -192,6 +193,50 @@ class UnscentedTracker(_Tracker):
 
     def _estimate(self):
         return self.mean.clone(), self.cov.clone()
+
+
+class IteratedTracker(UnscentedTracker):
+    """Unscented prediction, iterated extended Kalman update: Gauss-Newton steps on the
+    posterior mode with the measurement Jacobian from autograd (at most ``iterations``), so a
+    strongly nonlinear latent -> marker map is linearised where the state ends up, not where the
+    prediction put it."""
+
+    method = "iekf"
+
+    def __init__(self, measurement, model, settings=None, *, iterations: int = 5, **sigma_points):
+        super().__init__(measurement, model, settings, **sigma_points)
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        self.iterations = int(iterations)
+
+    def _linearise(self, state: torch.Tensor, use: torch.Tensor):
+        """Predicted visible coordinates ``(3k,)`` at ``state (n,)`` and their Jacobian ``(3k, n)``."""
+        def coordinates(s):
+            markers = self.measurement(s[self.layout.pose], s[self.layout.latent], differentiable=True)
+            return markers[use].reshape(-1)
+
+        with torch.enable_grad():
+            jacobian = torch.autograd.functional.jacobian(coordinates, state, vectorize=True)
+        with torch.no_grad():
+            return coordinates(state), jacobian
+
+    def _update(self, frame: torch.Tensor, use: torch.Tensor):
+        prior_mean, prior_cov = self.mean, self.cov
+        y = frame[use].reshape(-1)
+        noise = self.settings.marker_noise**2 * torch.eye(y.shape[0], dtype=y.dtype, device=y.device)
+        state = prior_mean
+        for _ in range(self.iterations):
+            predicted, jacobian = self._linearise(state, use)
+            s = jacobian @ prior_cov @ jacobian.T + noise
+            gain = torch.cholesky_solve(jacobian @ prior_cov, _cholesky(s, "innovation covariance")).T
+            new = prior_mean + gain @ (y - predicted - jacobian @ (prior_mean - state))
+            step = float((new - state).norm())
+            state = new
+            if step <= 1e-9 * (1.0 + float(state.norm())):
+                break
+        keep = torch.eye(state.shape[0], dtype=y.dtype, device=y.device) - gain @ jacobian
+        self.mean = state
+        self.cov = keep @ prior_cov @ keep.T + gain @ noise @ gain.T  # Joseph form: stays symmetric PSD
 
 
 class ParticleTracker(_Tracker):

@@ -116,11 +116,25 @@ class MarkerMeasurement:
         q[..., self.columns] = mean
         return q
 
+    def differentiable_angles(self, latents: torch.Tensor) -> torch.Tensor:
+        """:meth:`angles` through operations autograd can follow (for Jacobians)."""
+        gp = self.observe.gp
+        flat = latents.reshape(-1, latents.shape[-1])
+        mean = gp.kernel.cross(flat, gp.inputs) @ gp.alpha + self.observe.mean
+        q = self.fixed_angles.expand(flat.shape[0], -1).clone()
+        q[:, self.columns] = mean
+        return q.reshape(*latents.shape[:-1], -1)
+
     def local(self, latents: torch.Tensor) -> torch.Tensor:
         """Marker points ``(..., M, 3)`` in the skeleton's frame (no base pose)."""
         return self.tree.point_positions(self.angles(latents), self.points)
 
-    def __call__(self, poses: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:
-        """World marker positions ``(..., M, 3)`` for ``poses (..., 6)`` and ``latents (..., q)``."""
+    def __call__(self, poses: torch.Tensor, latents: torch.Tensor, *, differentiable: bool = False) -> torch.Tensor:
+        """World marker positions ``(..., M, 3)`` for ``poses (..., 6)`` and ``latents (..., q)``;
+        ``differentiable``: through operations autograd can follow."""
         rotation = self.reference_rotation @ rotation_matrix(poses[..., 3:])
-        return self.local(latents) @ rotation.transpose(-1, -2) + poses[..., None, :3]
+        if differentiable:
+            local = self.tree.point_positions(self.differentiable_angles(latents), self.points)
+        else:
+            local = self.local(latents)
+        return local @ rotation.transpose(-1, -2) + poses[..., None, :3]
