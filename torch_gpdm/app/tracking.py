@@ -23,12 +23,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..model import GPDM
+from .tracking_cameras import CameraMeasurement, project_points
 from .tracking_filters import IteratedTracker, ParticleTracker, UnscentedTracker
 from .tracking_measure import MarkerMeasurement
 from .tracking_state import TrackerSettings, TrackResult
 
-__all__ = ["METHODS", "IteratedTracker", "MarkerMeasurement", "ParticleTracker", "TrackResult", "TrackerSettings",
-           "UnscentedTracker", "load_prior", "track"]
+__all__ = ["METHODS", "CameraMeasurement", "IteratedTracker", "MarkerMeasurement", "ParticleTracker", "TrackResult", "TrackerSettings",
+           "UnscentedTracker", "load_prior", "project_points", "track"]
 
 METHODS = ("ukf", "iekf", "particle")
 
@@ -52,8 +53,11 @@ def load_prior(path, tree, *, map_location=None) -> GPDM:
 
 def track(markers, model: GPDM, tree, points: Sequence[str], *, method: str = "ukf",
           settings: TrackerSettings | None = None, joint_names: Sequence[str] | None = None, fixed_angles=None,
-          particles: int = 2000, seed: int = 0, progress: bool = False) -> TrackResult:
-    """Track ``markers (T, M, 3)`` on the skeleton points ``points`` (``M``) with ``model`` as prior.
+          cameras=None, start=None, particles: int = 2000, seed: int = 0, progress: bool = False) -> TrackResult:
+    """Track ``markers (T, M, 3)`` on the skeleton points ``points`` (``M``) with ``model`` as prior;
+    with ``cameras`` (``C`` calibrated cameras), ``markers`` are 2-D detections ``(T, C * M, 2)``
+    (marker ``m`` in camera ``c`` at ``c * M + m``; NaN: not detected) and ``start`` the first
+    frame's 3-D markers ``(M, 3)`` (e.g. triangulated).
 
     Args:
         method: ``"ukf"`` (unscented Kalman), ``"iekf"`` (unscented prediction, iterated
@@ -65,10 +69,12 @@ def track(markers, model: GPDM, tree, points: Sequence[str], *, method: str = "u
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     measurement = MarkerMeasurement(model, tree, points, joint_names=joint_names, fixed_angles=fixed_angles)
+    if cameras is not None:
+        measurement = CameraMeasurement(measurement, cameras)
     if method == "ukf":
         tracker = UnscentedTracker(measurement, model, settings)
     elif method == "iekf":
         tracker = IteratedTracker(measurement, model, settings)
     else:
         tracker = ParticleTracker(measurement, model, settings, particles=particles, seed=seed)
-    return tracker.track(markers, progress=progress)
+    return tracker.track(markers, start=start, progress=progress)

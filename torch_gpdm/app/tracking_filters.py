@@ -75,11 +75,24 @@ class _Tracker:
         q[idx, idx] = variance * self.settings.latent_noise_scale
         return q
 
-    def track(self, markers, *, progress: bool = False) -> TrackResult:
-        """Track ``markers (T, M, 3)`` (NaN: missing) from its first frame."""
-        markers = check_markers(markers, self.measurement.n_markers, dtype=self.dtype, device=self.device)
-        gate = self.settings.gate
-        mean, cov = initial_state(self.measurement, self.model, markers[0], self.settings)
+    def track(self, markers, *, start=None, progress: bool = False) -> TrackResult:
+        """Track ``markers (T, K, d)`` (NaN: missing) from its first frame.
+
+        ``start``: ``(M, 3)`` 3-D markers of the first frame that place the start state (e.g.
+        triangulated); default ``markers[0]``, which needs 3-D observations."""
+        dim = self.measurement.coordinate_dim
+        markers = check_markers(markers, self.measurement.n_observations, dtype=self.dtype, device=self.device,
+                                dim=dim)
+        gate = self.settings.gate_for(dim)
+        if start is None:
+            if dim != 3:
+                raise ValueError("tracking detections in images needs start=: the first frame's 3-D markers (M, 3), "
+                                 "e.g. triangulated")
+            start = markers[0]
+        start = torch.as_tensor(start, dtype=self.dtype, device=self.device)
+        if start.shape != (self.measurement.n_markers, 3):
+            raise ValueError(f"start must be the first frame's 3-D markers (M, 3), got shape {tuple(start.shape)}")
+        mean, cov = initial_state(self.measurement, self.model, start, self.settings)
         self._start(mean, cov)
         frames, n_markers = markers.shape[0], markers.shape[1]
         out = {k: [] for k in ("states", "covariances", "predicted", "predicted_cov", "markers")}
@@ -107,7 +120,7 @@ class _Tracker:
             out["covariances"].append(state_cov)
             out["predicted"].append(z_mean)
             out["predicted_cov"].append(z_cov)
-            out["markers"].append(self.measurement(state[self.layout.pose], state[self.layout.latent]))
+            out["markers"].append(self.measurement.world(state[self.layout.pose], state[self.layout.latent]))
         self._predict()
         next_mean, next_cov = self._predict_markers()
         if coasted.any():
@@ -132,8 +145,9 @@ class _Tracker:
         return self.measurement(states[..., self.layout.pose], states[..., self.layout.latent])
 
     def _marker_noise(self, like: torch.Tensor, n_markers: int) -> torch.Tensor:
-        eye = torch.eye(3, dtype=like.dtype, device=like.device)
-        return (self.settings.marker_noise**2 * eye).expand(n_markers, 3, 3)
+        dim = like.shape[-1]
+        eye = torch.eye(dim, dtype=like.dtype, device=like.device)
+        return (self.settings.marker_noise**2 * eye).expand(n_markers, dim, dim)
 
 
 class UnscentedTracker(_Tracker):

@@ -105,9 +105,20 @@ class MarkerMeasurement:
         self.latent_dim = model.latent_dim
         self.reference_rotation = torch.eye(3, dtype=self.model_dtype, device=self.device)
 
+    #: each observation is a 3-D marker position
+    coordinate_dim = 3
+
     @property
     def n_markers(self) -> int:
         return len(self.points)
+
+    @property
+    def n_observations(self) -> int:
+        return len(self.points)
+
+    def world(self, poses: torch.Tensor, latents: torch.Tensor, *, differentiable: bool = False) -> torch.Tensor:
+        """World marker positions ``(..., M, 3)`` (the same as calling the measurement)."""
+        return self(poses, latents, differentiable=differentiable)
 
     def angles(self, latents: torch.Tensor) -> torch.Tensor:
         """All joint values ``(..., J)`` at ``latents (..., q)`` (the GPDM's mean map)."""

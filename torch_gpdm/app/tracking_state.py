@@ -41,6 +41,12 @@ class TrackerSettings:
         initial_velocity: std of the base velocity at the first frame (data units / frame).
         initial_latent: std of the latent state at the first frame, as a fraction of the
             spread of the training latents.
+        initial_position: std of the base position at the first frame (data units; default
+            three times ``marker_noise``; set it when tracking in images, where the marker noise
+            is in pixels).
+
+    ``marker_noise`` is in the observations' unit: data units for 3-D markers, pixels for
+    detections in cameras.
     """
 
     marker_noise: float = 0.1
@@ -50,6 +56,7 @@ class TrackerSettings:
     gate_probability: float = 0.999
     initial_velocity: float = 1.0
     initial_latent: float = 0.05
+    initial_position: float | None = None
 
     def __post_init__(self):
         for name in ("marker_noise", "base_acceleration", "rotation_acceleration", "latent_noise_scale",
@@ -57,13 +64,21 @@ class TrackerSettings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"TrackerSettings.{name} must be a positive number, got {value!r}")
+        if self.initial_position is not None and not (math.isfinite(self.initial_position)
+                                                      and self.initial_position > 0):
+            raise ValueError(f"TrackerSettings.initial_position must be a positive number, got "
+                             f"{self.initial_position!r}")
         if not 0.0 < self.gate_probability <= 1.0:
             raise ValueError(f"gate_probability must be in (0, 1], got {self.gate_probability!r}")
 
     @property
     def gate(self) -> float:
         """Squared Mahalanobis distance of the gate for one 3-D marker."""
-        return math.inf if self.gate_probability == 1.0 else float(chi2.ppf(self.gate_probability, 3))
+        return self.gate_for(3)
+
+    def gate_for(self, dim: int) -> float:
+        """Squared Mahalanobis distance of the gate for one ``dim``-dimensional observation."""
+        return math.inf if self.gate_probability == 1.0 else float(chi2.ppf(self.gate_probability, dim))
 
 
 @dataclass(frozen=True)
@@ -114,11 +129,14 @@ def propagate(layout: StateLayout, prior, states: torch.Tensor):
     return new, variance
 
 
-def check_markers(markers, n_markers: int, *, dtype, device) -> torch.Tensor:
-    """``(T, M, 3)`` marker positions as a tensor; NaN marks a missing marker."""
+def check_markers(markers, n_markers: int, *, dtype, device, dim: int = 3) -> torch.Tensor:
+    """``(T, K, dim)`` observations (3-D markers, or 2-D detections per camera and marker) as a
+    tensor; NaN marks a missing one."""
     markers = torch.as_tensor(markers, dtype=dtype, device=device)
-    if markers.ndim != 3 or markers.shape[1:] != (n_markers, 3):
-        raise ValueError(f"markers must have shape (T, M={n_markers}, 3), got {tuple(markers.shape)}")
+    if markers.ndim != 3 or markers.shape[1:] != (n_markers, dim):
+        what = "markers" if dim == 3 else "detections (cameras x markers)"
+        raise ValueError(f"{what} must have shape (T, {'M' if dim == 3 else 'C*M'}={n_markers}, {dim}), "
+                         f"got {tuple(markers.shape)}")
     if markers.shape[0] == 0:
         raise ValueError("markers hold no frames")
     if torch.isinf(markers).any():
@@ -158,7 +176,7 @@ def initial_state(measurement: MarkerMeasurement, model, first: torch.Tensor, se
         mean[layout.before] = latents[rows[best] - 1]
     spread = latents.std(0) * settings.initial_latent
     var = first.new_zeros(layout.size)
-    var[:3] = (3 * settings.marker_noise) ** 2
+    var[:3] = (settings.initial_position or 3 * settings.marker_noise) ** 2
     var[3:6] = 0.05**2
     var[6:9] = settings.initial_velocity**2
     var[9:12] = (10 * settings.rotation_acceleration) ** 2
@@ -180,12 +198,13 @@ class TrackResult:
             rotation vector (about ``reference_rotation (3, 3)``).
         angles: ``(T, J)`` joint values at the filtered latent states.
         markers: ``(T, M, 3)`` marker positions at the filtered state.
-        predicted: ``(T, M, 3)`` each frame's markers predicted from the frames before it (row 0:
-            from the start state); ``predicted_cov (T, M, 3, 3)`` their covariance (with the
-            measurement noise): the gate ``d^T C^-1 d <= gate``.
-        next_markers, next_cov: the same for the frame after the last, ``(M, 3)``, ``(M, 3, 3)``.
+        predicted: ``(T, K, d)`` each frame's observations (3-D markers, ``K = M``, ``d = 3``; or
+            pixels in every camera, ``K = C * M``, ``d = 2``) predicted from the frames before it
+            (row 0: from the start state); ``predicted_cov (T, K, d, d)`` their covariance (with
+            the measurement noise): the gate ``r^T C^-1 r <= gate``.
+        next_markers, next_cov: the same for the frame after the last, ``(K, d)``, ``(K, d, d)``.
         coasted: ``(T,)`` bool, frames with no usable marker (the prior alone carried the track).
-        rejected: ``(T, M)`` bool, markers seen but outside the gate (not used).
+        rejected: ``(T, K)`` bool, observations seen but outside the gate (not used).
     """
 
     method: str
@@ -206,11 +225,12 @@ class TrackResult:
     extras: dict = field(default_factory=dict)
 
     def in_gate(self, detections: torch.Tensor, frame: int | None = None) -> torch.Tensor:
-        """``(K, M)`` bool: which of ``detections (K, 3)`` fall in each marker's gate for
+        """``(N, K)`` bool: which of ``detections (N, d)`` fall in each observation's gate for
         ``frame`` (default: the frame after the last)."""
         detections = torch.as_tensor(detections, dtype=self.predicted.dtype, device=self.predicted.device)
-        if detections.ndim != 2 or detections.shape[-1] != 3:
-            raise ValueError(f"detections must have shape (K, 3), got {tuple(detections.shape)}")
+        dim = self.predicted.shape[-1]
+        if detections.ndim != 2 or detections.shape[-1] != dim:
+            raise ValueError(f"detections must have shape (N, {dim}), got {tuple(detections.shape)}")
         mean, cov = (self.next_markers, self.next_cov) if frame is None else (self.predicted[frame],
                                                                               self.predicted_cov[frame])
         diff = detections[:, None, :] - mean[None]  # (K, M, 3)
