@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
@@ -221,3 +222,28 @@ def test_fit_rigid_recovers_a_known_motion():
     torch.testing.assert_close(found[0], rotation, rtol=0, atol=1e-10)
     torch.testing.assert_close(moved[0], shift, rtol=0, atol=1e-10)
     assert float(rms[0]) < 1e-10
+
+
+def test_unlabeled_detections_get_their_markers(flight):
+    result = track(flight["observed"][:20], flight["model"], flight["tree"], flight["points"],
+                   settings=flight["settings"])
+    g = torch.Generator().manual_seed(8)
+    frame = flight["truth"][20] + SIGMA * torch.randn(12, 3, generator=g, dtype=torch.float64)
+    order = torch.randperm(12, generator=g)
+    clutter = frame[:1] + 10.0
+    detections = torch.cat([frame[order], clutter])
+    assignment = result.assign(detections)
+    # detection i is marker order[i]: marker m is detection argsort(order)[m]
+    np.testing.assert_array_equal(assignment.detection_of, torch.argsort(order).numpy())
+    assert assignment.unassigned == [12]
+    assert assignment.ambiguous_markers == [] and assignment.ambiguous_detections == []
+    # a second detection right next to marker 3 is reported, and one of the two is left over
+    doubled = torch.cat([frame, frame[3:4] + 0.5 * SIGMA])
+    assignment = result.assign(doubled)
+    assert assignment.ambiguous_markers == [3]
+    assert assignment.detection_of[3] in (3, 12)
+    assert len(assignment.unassigned) == 1
+    with pytest.raises(ValueError, match=r"detections must have shape \(N, 3\)"):
+        result.assign(frame[:, :2])
+    with pytest.raises(ValueError, match=r"NaN"):
+        result.assign(torch.full((2, 3), float("nan")))

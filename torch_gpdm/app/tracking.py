@@ -8,7 +8,9 @@ an iterated extended-Kalman update, Jacobians by autograd) and particle
 (:mod:`.tracking_filters`), both tolerant of missing markers (NaN) and of frames with none
 (coasted on the prior, flagged in ``result.coasted`` and warned about). Each frame's result
 carries the markers predicted for it from the frames before, with covariance and a gate
-(``result.in_gate``), and ``result.next_markers`` for the frame after the last.
+(``result.in_gate``), and ``result.next_markers`` for the frame after the last;
+``result.assign(detections)`` labels unlabeled detections with them (gating + Hungarian
+assignment, :mod:`.tracking_assign`), reporting what stayed ambiguous.
 
 A checkpoint trained on one trial serves as the prior on another: the loaded model (its
 ``channels`` name the skeleton joints it models) is all it takes::
@@ -23,13 +25,14 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..model import GPDM
+from .tracking_assign import Assignment, assign_detections
 from .tracking_cameras import CameraMeasurement, project_points
 from .tracking_filters import IteratedTracker, ParticleTracker, UnscentedTracker
 from .tracking_measure import MarkerMeasurement
 from .tracking_state import TrackerSettings, TrackResult
 
-__all__ = ["METHODS", "CameraMeasurement", "IteratedTracker", "MarkerMeasurement", "ParticleTracker", "TrackResult", "TrackerSettings",
-           "UnscentedTracker", "load_prior", "project_points", "track"]
+__all__ = ["METHODS", "Assignment", "CameraMeasurement", "IteratedTracker", "MarkerMeasurement", "ParticleTracker", "TrackResult", "TrackerSettings",
+           "UnscentedTracker", "assign_detections", "load_prior", "project_points", "track"]
 
 METHODS = ("ukf", "iekf", "particle")
 

@@ -238,3 +238,13 @@ class TrackResult:
         solved = torch.linalg.solve_triangular(factor.expand(diff.shape[0], -1, -1, -1), diff[..., None],
                                                upper=False)
         return (solved.squeeze(-1) ** 2).sum(-1) <= self.gate
+
+    def assign(self, detections, frame: int | None = None):
+        """Unlabeled ``detections (N, d)`` -> observations by gating + Hungarian assignment on the
+        predictions for ``frame`` (default: the frame after the last); see
+        :func:`~.tracking_assign.assign_detections`."""
+        from .tracking_assign import assign_detections
+
+        mean, cov = (self.next_markers, self.next_cov) if frame is None else (self.predicted[frame],
+                                                                              self.predicted_cov[frame])
+        return assign_detections(mean, cov, detections, self.gate)
