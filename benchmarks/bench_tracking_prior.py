@@ -15,6 +15,9 @@ it (the constant-acceleration model needs them), so every method is scored on th
 Caveat: each held-out trial's skeleton lengths and DH constants are calibrated on that whole
 trial (as ``fit_trial`` does), for the tracker and the PCA baseline alike.
 
+Correspondence: each frame's visible markers, unlabeled, are labelled by the Hungarian
+assignment to each method's predictions (same frames for all); the fraction labelled right.
+
 Prints JSON lines: one per (held-out trial, method), a summary per method over the held-out
 trials, and the target check (GPDM median <= 0.5 x constant acceleration); ``--in-sample`` adds
 rows (``in_sample: true``, not in the summaries) for the training trials themselves.
@@ -31,6 +34,7 @@ import numpy as np
 import torch
 from _common import SHARED_DATA, emit, require
 from scipy.interpolate import CubicSpline
+from scipy.optimize import linear_sum_assignment
 
 from kinematics import bat_wing, fit_trial, read_marker_csv
 from torch_gpdm import GPDM
@@ -129,6 +133,21 @@ def summary(values: np.ndarray) -> dict:
     finite = values[np.isfinite(values)]
     return {"median_cm": float(np.median(finite)), "mean_cm": float(np.mean(finite)),
             "p90_cm": float(np.percentile(finite, 90)), "n": int(finite.size), "failed": int(values.size - finite.size)}
+
+
+def correspondence_accuracy(predicted: torch.Tensor, markers: torch.Tensor, frames: torch.Tensor) -> dict:
+    """Label each frame's visible markers (as unlabeled points) by the Hungarian assignment that
+    minimises the summed distance to ``predicted (T, M, 3)``; fraction labelled right."""
+    right = total = 0
+    for t in frames.nonzero().flatten().tolist():
+        seen = torch.isfinite(markers[t]).all(-1) & torch.isfinite(predicted[t]).all(-1)
+        if int(seen.sum()) < 2:
+            continue
+        cost = torch.cdist(predicted[t][seen], markers[t][seen]).numpy()
+        rows, cols = linear_sum_assignment(cost)
+        right += int((rows == cols).sum())
+        total += len(rows)
+    return {"correct": right / max(total, 1), "markers": total}
 
 
 def gap_filling(model, fitted, markers, settings, fraction, generator):
@@ -236,6 +255,10 @@ def main() -> None:
                      } if kind in results else {}
             emit(NAME, trial=number, in_sample=in_sample, method=method, frames=int(markers.shape[0]), markers=int(markers.shape[1]),
                  **summary(values), **extra)
+        frames = scored.any(-1)
+        for method in ("gpdm_prior_ukf", "gpdm_prior_iekf", "constant_velocity", "constant_acceleration"):
+            emit(NAME, stage="correspondence", trial=number, in_sample=in_sample, method=method,
+                 **correspondence_accuracy(predictions[method], markers, frames))
         if args.gaps > 0 and not in_sample:
             for method, values in gap_filling(model, fitted, markers, settings, args.gaps,
                                               generator).items():
