@@ -3,19 +3,27 @@
 Target: 100 new latent steps (300 free coordinates) of the GPDM trained on the reference walk
 (the original code's MAP model in ``wang_gpdm_reference``: q=3, second order, linear+RBF), the
 training latents, hyperparameters and first two states fixed (TPAMI section 5.1). Both samplers
-start at the mean prediction and evaluate the same batched log-density; both ESS values are
+start at the mean prediction and evaluate the same trajectory density; both ESS values are
 Stan's multi-chain estimator on the sampled trajectories (emcee's walkers taken as chains), and
 emcee's own autocorrelation-time ESS is printed too. Wall time includes warm-up / burn-in.
 
-emcee in 300 dimensions needs >= 602 walkers and mixes slowly: its ESS from a short run is an
-over-estimate (the autocorrelation time is under-estimated), which favours emcee here. A speed-up
-is printed only when both runs have split R-hat < 1.1 (otherwise ``speedup`` is null: an ESS
-from unmixed chains counts their starting points).
+HMC moves in the GP's standardised innovations by default (``--precondition innovations``,
+:mod:`torch_gpdm.reparam`: an exact bijection in which the target is a standard normal; its
+log-density and gradient are computed through the change of variables, log-Jacobian included).
+emcee gets its recommended >= 2 d walkers on the untransformed density (its cheapest evaluation)
+and the same wall-clock budget as HMC (``--emcee-seconds``, default HMC's time), or, with
+``--emcee-coordinates innovations``, the same coordinates as HMC.
+
+emcee in 300 dimensions mixes slowly: its ESS from a short run is an over-estimate (the
+autocorrelation time is under-estimated), which favours emcee here. A speed-up is printed only
+when both runs have split R-hat < 1.1 (otherwise ``speedup`` is null: an ESS from unmixed
+chains counts their starting points).
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 import warnings
 
 import numpy as np
@@ -24,6 +32,7 @@ from _common import SHARED_DATA, emit, require
 
 from torch_gpdm import GPDM, diagnostics
 from torch_gpdm.ensemble import run_emcee
+from torch_gpdm.reparam import InnovationWhitening
 from torch_gpdm.sampling import TrajectoryTarget, sample_trajectories
 
 #: the split R-hat below which a run's ESS is trusted
@@ -42,22 +51,29 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=100, help="new latent steps T")
     parser.add_argument("--chains", type=int, default=16, help="HMC chains, batched (16 cost about as much as 4)")
-    parser.add_argument("--warmup", type=int, default=300)
-    parser.add_argument("--samples", type=int, default=200)
-    parser.add_argument("--leapfrog", type=int, default=20, help="leapfrog steps per HMC transition")
+    parser.add_argument("--warmup", type=int, default=30)
+    parser.add_argument("--samples", type=int, default=50)
+    parser.add_argument("--leapfrog", type=int, default=6, help="leapfrog steps per HMC transition")
+    parser.add_argument("--step-size", type=float, default=0.25,
+                        help="HMC's initial step size, then adapted (a standard normal in d = 300 needs ~d^-1/4)")
+    parser.add_argument("--precondition", default="innovations", choices=["innovations", "laplace", "none"])
     parser.add_argument("--walkers", type=int, default=0, help="emcee walkers (default 2 T q + 2)")
-    parser.add_argument("--burn", type=int, default=200)
-    parser.add_argument("--emcee-steps", type=int, default=300)
+    parser.add_argument("--emcee-seconds", type=float, default=0.0,
+                        help="emcee's wall-clock budget (default: as long as HMC took)")
+    parser.add_argument("--emcee-coordinates", default="latents", choices=["latents", "innovations"])
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     model = reference_model()
 
     generator = torch.Generator().manual_seed(args.seed)
+    precondition = None if args.precondition == "none" else args.precondition
     hmc = sample_trajectories(model, args.steps, args.samples, chains=args.chains, warmup=args.warmup,
-                              n_steps=args.leapfrog, adapt_mass=True, generator=generator)
+                              n_steps=args.leapfrog, step_size=args.step_size, adapt_mass=precondition != "innovations",
+                              precondition=precondition, generator=generator)
     hmc_report = hmc.summary()
     emit("trajectory_hmc", steps=args.steps, dims=args.steps * model.latent_dim, chains=args.chains,
-         warmup=args.warmup, samples=args.samples, leapfrog=args.leapfrog,
+         warmup=args.warmup, samples=args.samples, leapfrog=args.leapfrog, precondition=args.precondition,
+         step_size=float(np.mean(hmc_report["step_size"])),
          **{k: hmc_report[k] for k in ("acceptance", "divergences", "ess_min", "ess_median", "rhat_max", "seconds",
                                        "ess_per_second")})
 
@@ -66,11 +82,33 @@ def main() -> None:
     centre = target.flatten(target.mean_prediction)
     # a small ball around the mean prediction, about the size of the one-step noise
     initial = centre + target.noise.sqrt() * torch.randn(walkers, target.dim, dtype=centre.dtype, generator=generator)
-    ens = run_emcee(target, initial, steps=args.emcee_steps, burn=args.burn, generator=generator)
+    density = target
+    if args.emcee_coordinates == "innovations":
+        whitening = InnovationWhitening(target)
+        density, initial = whitening, whitening.from_target(initial)
+    budget = args.emcee_seconds or hmc_report["seconds"]
+    # Ensemble steps that fit the budget, from a short timed probe; half of them burn-in.
+    begin = time.perf_counter()
+    run_emcee(density, initial, steps=3, generator=torch.Generator().manual_seed(args.seed))
+    per_step = (time.perf_counter() - begin) / 3
+    total = max(20, int(budget / per_step))
+    ens = run_emcee(density, initial, steps=total - total // 2, burn=total // 2, generator=generator)
+    while ens.seconds < budget:  # the probe over-estimated the cost: use the rest of the budget
+        more = run_emcee(density, state=ens.state, steps=max(1, int((budget - ens.seconds) / per_step)))
+        draws = ens.samples.shape[1]
+        ens.acceptance = (draws * ens.acceptance + more.samples.shape[1] * more.acceptance) / (
+            draws + more.samples.shape[1])
+        ens.samples, ens.state = torch.cat([ens.samples, more.samples], 1), more.state
+        ens.seconds += more.seconds
+    if args.emcee_coordinates == "innovations":
+        with torch.no_grad():  # in chunks: the recursion holds (rows, T, T) and (rows, T, Np) buffers
+            flat = ens.samples.reshape(-1, target.dim)
+            ens.samples = torch.cat([whitening.to_target(rows) for rows in flat.split(1024)]).reshape(
+                ens.samples.shape)
     ens_report = diagnostics.summarize(ens.samples, seconds=ens.seconds)
     emcee_ess = float(walkers * ens.samples.shape[1] / np.max(ens.autocorr_time()))
-    emit("trajectory_emcee", steps=args.steps, dims=target.dim, walkers=walkers, burn=args.burn,
-         samples=args.emcee_steps, acceptance=float(ens.acceptance.mean()), ess_min=ens_report["ess_min"],
+    emit("trajectory_emcee", steps=args.steps, dims=target.dim, walkers=walkers, burn=total // 2,
+         samples=int(ens.samples.shape[1]), coordinates=args.emcee_coordinates, acceptance=float(ens.acceptance.mean()), ess_min=ens_report["ess_min"],
          ess_median=ens_report["ess_median"], rhat_max=ens_report["rhat_max"], emcee_autocorr_ess_min=emcee_ess,
          seconds=ens.seconds, ess_per_second=ens_report["ess_min"] / ens.seconds)
     best_emcee = max(ens_report["ess_min"], emcee_ess) / ens.seconds

@@ -8,7 +8,10 @@ Chains start from the mean prediction. :class:`TrajectoryTarget` evaluates that 
 batch of chains at once: the training block of the joint kernel is factored once, and each
 evaluation only conditions the new pairs on it (a ``T x T`` Schur complement per chain).
 By default HMC moves in coordinates whitened at the density's mode (:class:`LaplaceWhitening`),
-an exact change of variables that lets it take far larger steps.
+an exact change of variables that lets it take far larger steps. For long trajectories, where the
+density is far from Gaussian in the latents (the predictive variance grows away from the data),
+``precondition="innovations"`` moves in the GP's standardised innovations
+(:class:`~torch_gpdm.reparam.InnovationWhitening`), in which the target is a standard normal.
 """
 
 from __future__ import annotations
