@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -33,6 +34,17 @@ def shared_data() -> Path:
 def shared_file(shared_data):
     """``shared_file("cmu_mocap_walk/35_01.amc")`` -> Path, skipping if that file is missing."""
     return require_file
+
+
+#: the original code's MAP model of a CMU walk, with its exact objective (see its PROVENANCE.md)
+REFERENCE_WALK = "wang_gpdm_reference/example_model.npz"
+
+
+@pytest.fixture(scope="session")
+def walk() -> dict:
+    """The arrays of the reference walk model (``Y``, ``X``, ``theta``, ``thetad``, ``w``, ...)."""
+    with np.load(require_file(REFERENCE_WALK)) as data:
+        return {k: data[k] for k in data.files}
 
 
 @pytest.fixture(autouse=True, scope="session")

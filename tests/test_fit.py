@@ -25,7 +25,6 @@ from torch_gpdm.linalg import safe_cholesky
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*constant data columns:UserWarning")
 
-WALK_NPZ = "wang_gpdm_reference/example_model.npz"
 WALK_AMC = "cmu_mocap_walk/07_01-walk.amc"
 BAT_CSV = "bat_brown_aeml_kinematics/BatData_Riskin_Cynopterus_05.csv"
 BAT_MARKERS = ["shdR", "elbR", "wstR", "mcp3R", "ip3R", "t3R", "t4R"]  # t4R has occlusion gaps
@@ -139,12 +138,6 @@ def test_fit_rejects_bad_options():
 
 
 # ---------------------------------------------------------------------- real data
-@pytest.fixture(scope="module")
-def walk():
-    with np.load(require_file(WALK_NPZ)) as data:
-        return {k: data[k] for k in data.files}
-
-
 def test_reference_walk_reaches_original_optimum(walk):
     model = GPDM(walk["Y"], 3, center=False)  # the original's initialisation and defaults
     assert model.wang_model_type == (0, 1, 5)

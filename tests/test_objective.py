@@ -14,26 +14,17 @@ import numpy as np
 import pytest
 import reference_gpdm as ref
 import torch
-from conftest import require_file
 from torch.func import functional_call
 
 from torch_gpdm import GPDM
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*constant data columns:UserWarning")
 
-REFERENCE = "wang_gpdm_reference/example_model.npz"
 PUBLISHED = -3549.9764075214  # PROVENANCE.md, original code run in GNU Octave
 
 # (input code, output code) of the original modelType, and the dynamics kernel codes
 DYNAMICS = [(0, 1), (0, 0), (1, 1), (1, 0), (2, 0), (2, 1)]
 KERNELS = [1, 2, 5]
-
-
-@pytest.fixture(scope="module")
-def walk():
-    path = require_file(REFERENCE)
-    with np.load(path) as data:
-        return {k: data[k] for k in data.files}
 
 
 def thetad_for(kernel: int, lin_rbf: np.ndarray) -> np.ndarray:

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import reference_gpdm as ref
 import torch
-from conftest import require_file
 from scipy import stats
 
 from torch_gpdm import GPDM
@@ -24,13 +23,6 @@ from torch_gpdm.sampling import TrajectoryTarget, require_dynamics, sample_traje
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*constant data columns:UserWarning")
 
-REFERENCE = "wang_gpdm_reference/example_model.npz"
-
-
-@pytest.fixture(scope="module")
-def walk():
-    with np.load(require_file(REFERENCE)) as data:
-        return {k: data[k] for k in data.files}
 
 
 def model_of(walk, model_type=None) -> GPDM:

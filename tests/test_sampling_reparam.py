@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 import reference_gpdm as ref
 import torch
-from conftest import require_file
 
 from torch_gpdm import GPDM
 from torch_gpdm.ensemble import agreement, run_emcee
@@ -24,14 +22,7 @@ from torch_gpdm.sampling import TrajectoryTarget, sample_trajectories
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*constant data columns:UserWarning")
 
-REFERENCE = "wang_gpdm_reference/example_model.npz"
 MODEL_TYPES = [(0, 1, 5), (2, 0, 5), (1, 1, 5)]  # second order velocity, first order position, difference inputs
-
-
-@pytest.fixture(scope="module")
-def walk():
-    with np.load(require_file(REFERENCE)) as data:
-        return {k: data[k] for k in data.files}
 
 
 def model_of(walk, model_type=None) -> GPDM:
