@@ -135,6 +135,23 @@ def test_fit_rejects_bad_options():
         fit(model, rounds=0)
     with pytest.raises(ValueError, match="balance"):
         fit(model, balance="foo")
+    with pytest.raises(ValueError, match="threads"):
+        fit(model, threads=0)
+
+
+@pytest.mark.parametrize(("threads", "during"), [("auto", 1), (None, 3), (2, 2)])
+def test_fit_threads_apply_during_the_fit_and_are_restored(threads, during):
+    sequences, _, _ = ref.circle_cycle(4, lengths=(30,), D=6)  # 29 frames: a small fit
+    model = GPDM(sequences, 2)
+    seen = []
+    previous = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        fit(model, rounds=2, iterations=2, threads=threads, callback=lambda *_: seen.append(torch.get_num_threads()))
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(previous)
+    assert seen and set(seen) == {during}
 
 
 # ---------------------------------------------------------------------- real data

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -28,6 +29,31 @@ from .model import GPDM, resolve_balance
 log = logging.getLogger(__name__)
 
 SCHEDULES = ("joint", "alternating")
+
+#: up to this many frames a fit on the CPU runs on one intra-op thread (see :func:`fit`)
+SMALL_FIT_FRAMES = 512
+
+
+@contextmanager
+def _intra_op_threads(count: int | None):
+    """Run the block with ``torch.set_num_threads(count)`` (``None``: unchanged), then restore."""
+    previous = torch.get_num_threads()
+    if count is not None and count != previous:
+        torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != previous:
+            torch.set_num_threads(previous)
+
+
+def _fit_threads(model: GPDM, threads: int | str | None) -> int | None:
+    if threads == "auto":
+        small = model.n_frames <= SMALL_FIT_FRAMES and model.X.device.type == "cpu"
+        return 1 if small else None
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads must be 'auto', None or a positive integer, got {threads!r}")
+    return threads
 
 
 @dataclass
@@ -138,6 +164,7 @@ def fit(
     update_w: bool = True,
     progress: bool = False,
     callback=None,
+    threads: int | str | None = "auto",
 ) -> FitResult:
     """Fit ``model`` in place by maximising the GPDM posterior.
 
@@ -149,6 +176,10 @@ def fit(
         update_w: set ``w`` in closed form at the start of each round (the original's scheme).
         progress: show a progress bar over rounds.
         callback: called as ``callback(round, objective)`` after each round.
+        threads: torch intra-op threads during the fit, restored afterwards. ``"auto"``: one
+            thread for CPU models of at most ``SMALL_FIT_FRAMES`` frames, whose kernel matrices
+            are too small to split (waking OpenMP threads for a 130 x 130 Cholesky cost more than
+            it saved: 2-4x slower on a busy 2-core machine), else unchanged; ``None``: unchanged.
 
     Returns:
         ``FitResult(model, history)``; ``history.objective`` holds the objective at the start
@@ -163,6 +194,12 @@ def fit(
     if rounds < 1 or iterations < 1:
         raise ValueError(f"rounds and iterations must be >= 1, got {rounds} and {iterations}")
     lam = resolve_balance(balance, model.data_dim, model.latent_dim)
+    with _intra_op_threads(_fit_threads(model, threads)):
+        return _fit(model, schedule, lam, rounds, iterations, tol, update_w, progress, callback)
+
+
+def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, tol: float, update_w: bool,
+         progress: bool, callback) -> FitResult:
     history = FitHistory(schedule=schedule, balance=lam)
     start = time.perf_counter()
     latents, hypers = [model.X], model.hyperparameters()
