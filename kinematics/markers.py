@@ -15,9 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from torch_gpdm.datasets import _is_marker_header
-from torch_gpdm.datasets.paths import _existing
-from torch_gpdm.datasets.tables import _read_table
+from torch_gpdm.datasets import existing_file, is_marker_header, read_table
 
 from .dh import KinematicTree, _listing
 from .skeletons import AEML_BAT_MARKERS
@@ -80,9 +78,9 @@ class MarkerTrajectory:
 
 def read_marker_csv(path) -> MarkerTrajectory:
     """An AEML-style marker CSV (``<marker>_X,<marker>_Y,<marker>_Z`` columns, NaN gaps)."""
-    path = _existing(path)
-    header, data = _read_table(path, ",")
-    if not _is_marker_header(header):
+    path = existing_file(path)
+    header, data = read_table(path, ",")
+    if not is_marker_header(header):
         raise ValueError(f"{path}: not a marker CSV; expected a header of <marker>_X,<marker>_Y,<marker>_Z triplets")
     names = [h[:-2] for h in header[::3]]
     return MarkerTrajectory(names, data.reshape(data.shape[0], len(names), 3), source=str(path))
@@ -91,7 +89,7 @@ def read_marker_csv(path) -> MarkerTrajectory:
 def load_marker_map(path) -> dict[str, str]:
     """A marker -> point map from JSON (``{"shdR": "shoulder_R", ...}``) or TOML (``shdR =
     "shoulder_R"``, or the same under a ``[markers]`` table)."""
-    path = _existing(path)
+    path = existing_file(path)
     text = path.read_text()
     if path.suffix.lower() == ".toml":
         try:

@@ -18,19 +18,22 @@ from __future__ import annotations
 from .amc import CMU_FRAME_RATE, load_amc, read_asf_dofs
 from .gaps import GAP_POLICIES
 from .motion import MotionData
-from .paths import _existing
-from .tables import _is_marker_header, load_array, load_bat_csv, load_csv
+from .paths import existing_file
+from .tables import is_marker_header, load_array, load_bat_csv, load_csv, read_table
 
 __all__ = [
     "CMU_FRAME_RATE",
     "GAP_POLICIES",
     "MotionData",
+    "existing_file",
+    "is_marker_header",
     "load_amc",
     "load_array",
     "load_bat_csv",
     "load_csv",
     "load_motion",
     "read_asf_dofs",
+    "read_table",
 ]
 
 _ARRAY_EXT = (".npy", ".npz")
@@ -44,7 +47,7 @@ def load_motion(path, **kw) -> MotionData:
     is ``<marker>_X/_Y/_Z`` triplets, else :func:`load_csv`; ``.npy``/``.npz`` ->
     :func:`load_array`. Keyword arguments go to the chosen loader.
     """
-    p = _existing(path)
+    p = existing_file(path)
     ext = p.suffix.lower()
     if ext == ".amc":
         return load_amc(p, **kw)
@@ -53,7 +56,7 @@ def load_motion(path, **kw) -> MotionData:
     if ext in _TABLE_EXT:
         with p.open() as fh:
             first = fh.readline().strip()
-        if _is_marker_header([t.strip() for t in first.split(",")]):
+        if is_marker_header([t.strip() for t in first.split(",")]):
             return load_bat_csv(p, **kw)
         return load_csv(p, **kw)
     raise ValueError(

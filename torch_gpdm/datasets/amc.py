@@ -8,7 +8,7 @@ import re
 import numpy as np
 
 from .motion import MotionData
-from .paths import _existing
+from .paths import existing_file
 
 logger = logging.getLogger(__name__)
 
@@ -22,7 +22,7 @@ def read_asf_dofs(path) -> dict[str, list[str]]:
         ``{"root": ["tx", "ty", "tz", "rx", "ry", "rz"], "lfemur": ["rx", "ry", "rz"], ...}``;
         bones without a ``dof`` line (e.g. ``lhipjoint``) map to ``[]``.
     """
-    path = _existing(path)
+    path = existing_file(path)
     text = path.read_text()
     root = re.search(r"^\s*:root\b(.*?)^\s*:", text, re.DOTALL | re.MULTILINE)
     order = re.search(r"^\s*order\s+([^\n]+)", root.group(1), re.MULTILINE) if root else None
@@ -52,7 +52,7 @@ def load_amc(path, asf=None, *, frame_rate: float = CMU_FRAME_RATE) -> MotionDat
         MotionData, channels in the bone order of the first frame. Frame numbers in the file are
         1-based; ``frame_index`` is 0-based. A jump in the numbering starts a new sequence.
     """
-    path = _existing(path)
+    path = existing_file(path)
     numbers: list[int] = []
     frames: list[dict[str, list[float]]] = []
     units = "deg"

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _existing(path) -> Path:
+def existing_file(path) -> Path:
+    """``path`` as a ``Path``, or ``FileNotFoundError`` naming it."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"motion file not found: {p}")

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .motion import MotionData
-from .paths import _existing, _frame_rows
+from .paths import _frame_rows, existing_file
 
 _AXES = ("_X", "_Y", "_Z")
 
@@ -20,7 +20,7 @@ def _is_number(tok: str) -> bool:
     return True
 
 
-def _read_table(path: Path, delimiter: str | None) -> tuple[list[str] | None, np.ndarray]:
+def read_table(path: Path, delimiter: str | None) -> tuple[list[str] | None, np.ndarray]:
     """Header (or ``None``) and a ``(T, D)`` float array; empty fields become NaN.
 
     Blank lines are skipped (as ``numpy.genfromtxt`` does), so data rows are numbered
@@ -54,7 +54,7 @@ def _read_table(path: Path, delimiter: str | None) -> tuple[list[str] | None, np
     return header, data
 
 
-def _is_marker_header(header: list[str] | None) -> bool:
+def is_marker_header(header: list[str] | None) -> bool:
     """True for headers made of ``<marker>_X, <marker>_Y, <marker>_Z`` triplets."""
     if not header or len(header) % 3:
         return False
@@ -90,8 +90,8 @@ def load_csv(
     Returns:
         MotionData whose channels are the header names (or ``c0, c1, ...``).
     """
-    path = _existing(path)
-    header, data = _read_table(path, delimiter)
+    path = existing_file(path)
+    header, data = read_table(path, delimiter)
     if data.shape[0] == 0:
         raise ValueError(f"{path}: no data rows, shape {data.shape}")
     names = header if header is not None else [f"c{j}" for j in range(data.shape[1])]
@@ -142,9 +142,9 @@ def load_bat_csv(
         MotionData with ``3 * len(markers)`` channels and ``meta["markers"]``. Units are those
         of the file (cm, m or mm depending on the lab).
     """
-    path = _existing(path)
-    header, data = _read_table(path, ",")
-    if not _is_marker_header(header):
+    path = existing_file(path)
+    header, data = read_table(path, ",")
+    if not is_marker_header(header):
         raise ValueError(
             f"{path}: not a bat marker CSV; expected a header of <marker>_X,<marker>_Y,<marker>_Z "
             f"triplets (use load_csv for plain tables)"
@@ -186,7 +186,7 @@ def load_array(
 
     For ``.npz``, ``key`` picks the array; default the only array in the file, else ``"Y"``.
     """
-    path = _existing(path)
+    path = existing_file(path)
     try:
         loaded = np.load(path, allow_pickle=False)
     except ValueError as exc:
