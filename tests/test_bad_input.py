@@ -80,7 +80,8 @@ def test_sequences_too_short_for_order(order, lengths, frames):
 
 def test_shortest_allowed_sequences_work():
     for order in (1, 2):
-        GPDM([RNG.standard_normal((order + 1, 5)), Y], 2, order=order).neg_log_posterior()
+        value = GPDM([RNG.standard_normal((order + 1, 5)), Y], 2, order=order).neg_log_posterior()
+        assert torch.isfinite(value)
 
 
 def test_from_wang_segment_too_short():

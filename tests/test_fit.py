@@ -248,21 +248,26 @@ def _cycle_model(seed=5):
     return GPDM(sequences, 2)
 
 
-def test_transient_nan_objective_is_rejected(monkeypatch):
-    """NaN at some trial points of the line search: the fit backs off and recovers."""
-    model = _cycle_model()
+def _corrupt_every(monkeypatch, model, period: int, corrupt) -> None:
+    """Make every ``period``-th optimiser evaluation of the objective return ``corrupt(value)``."""
     original = model.neg_log_posterior
     calls = {"n": 0}
 
-    def flaky(*args, **kwargs):
+    def corrupted(*args, **kwargs):
         value = original(*args, **kwargs)
         if kwargs.get("boxed_priors"):  # only the optimiser's evaluations
             calls["n"] += 1
-            if calls["n"] % 3 == 0:
-                return value * float("nan")
+            if calls["n"] % period == 0:
+                return corrupt(value)
         return value
 
-    monkeypatch.setattr(model, "neg_log_posterior", flaky)
+    monkeypatch.setattr(model, "neg_log_posterior", corrupted)
+
+
+def test_transient_nan_objective_is_rejected(monkeypatch):
+    """NaN at some trial points of the line search: the fit backs off and recovers."""
+    model = _cycle_model()
+    _corrupt_every(monkeypatch, model, 3, lambda value: value * float("nan"))
     result = fit(model, rounds=5, iterations=5)
     check_fit(model, result)
     assert result.history.failed_evaluations > 0
@@ -270,18 +275,8 @@ def test_transient_nan_objective_is_rejected(monkeypatch):
 
 def test_nan_gradient_is_rejected(monkeypatch):
     model = _cycle_model()
-    original = model.neg_log_posterior
-    calls = {"n": 0}
-
-    def nan_grad(*args, **kwargs):
-        value = original(*args, **kwargs)
-        if kwargs.get("boxed_priors"):
-            calls["n"] += 1
-            if calls["n"] % 4 == 0:
-                return value + 0.0 * torch.sqrt(-model.X.sum().abs() - 1.0)  # finite value, NaN gradient
-        return value
-
-    monkeypatch.setattr(model, "neg_log_posterior", nan_grad)
+    # finite value, NaN gradient
+    _corrupt_every(monkeypatch, model, 4, lambda value: value + 0.0 * torch.sqrt(-model.X.sum().abs() - 1.0))
     result = fit(model, rounds=4, iterations=5)
     check_fit(model, result)
     assert result.history.failed_evaluations > 0
