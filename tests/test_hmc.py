@@ -128,6 +128,49 @@ def test_band_rule_keeps_acceptance_inside_the_band():
     assert 0.55 < result.summary()["acceptance"] < 0.95
 
 
+def gaussian_gradient(mean, cov):
+    """``x (C, d) -> (C, d)``: the gradient of N(mean, cov)'s log-density."""
+    precision = torch.linalg.inv(cov)
+    return lambda x: -(x - mean) @ precision
+
+
+def test_a_guide_gradient_steers_the_leapfrog_but_the_target_decides():
+    """The leapfrog follows the gradient of a Gaussian 1.44x wider than the target; the
+    Metropolis test evaluates the true density (without autograd), so the draws have the
+    target's covariance and marginals. Had the guide entered the test, their covariance would be
+    1.44x the target's. (A guide's mismatch caps the trajectory length that keeps acceptance up,
+    hence the lower target acceptance here.)"""
+    calls = []
+
+    def target(x):
+        calls.append(x.requires_grad)
+        return gaussian(MEAN_2D, COV_2D)(x)
+
+    guide = gaussian_gradient(MEAN_2D, 1.44 * COV_2D)
+    initial = torch.randn(4, 2, dtype=torch.float64, generator=seeded(21))
+    result = run_hmc(target, initial, samples=600, warmup=200, n_steps=8, target_accept=0.6, gradient=guide,
+                     generator=seeded(22))
+    summary = result.summary()
+    assert not any(calls)  # the target's gradient was never taken
+    assert len(calls) < 1.2 * (800 + 60)  # about one evaluation per transition (plus the step-size search)
+    assert summary["rhat_max"] < 1.05 and summary["acceptance"] > 0.2
+    draws = result.samples.reshape(-1, 2)
+    mcse = torch.sqrt(torch.diagonal(COV_2D) / summary["ess_min"])
+    assert ((draws.mean(0) - MEAN_2D).abs() < 4 * mcse).all()
+    torch.testing.assert_close(torch.cov(draws.T), COV_2D, rtol=0.1, atol=0.0)
+    assert min(ks_pvalues(result.samples, MEAN_2D, torch.diagonal(COV_2D).sqrt(), every=2)) > 1e-3
+
+
+def test_the_exact_gradient_as_guide_matches_autograd_acceptance():
+    """With the target's own gradient as the guide, the guided kernel makes the same moves as the
+    autograd one: identical draws for the same seed (up to round-off)."""
+    initial = torch.randn(3, 2, dtype=torch.float64, generator=seeded(23))
+    plain = run_hmc(gaussian(MEAN_2D, COV_2D), initial, samples=30, warmup=20, generator=seeded(24))
+    guided = run_hmc(gaussian(MEAN_2D, COV_2D), initial, samples=30, warmup=20, generator=seeded(24),
+                     gradient=gaussian_gradient(MEAN_2D, COV_2D))
+    torch.testing.assert_close(guided.samples, plain.samples, atol=1e-8, rtol=0)
+
+
 # --------------------------------------------------------------- reproducibility
 def test_same_seed_same_draws_and_chains_are_independent():
     log_prob = gaussian(MEAN_2D, COV_2D)
@@ -139,7 +182,8 @@ def test_same_seed_same_draws_and_chains_are_independent():
 
 
 @pytest.mark.filterwarnings("ignore::torch_gpdm.hmc.SamplerWarning")  # warm-up far too short on purpose
-@pytest.mark.parametrize("options", [{}, {"adapt_mass": True}, {"adapt_step_size": "band"}])
+@pytest.mark.parametrize("options", [{}, {"adapt_mass": True}, {"adapt_step_size": "band"},
+                                     {"gradient": gaussian_gradient(MEAN_2D, COV_2D)}])
 def test_resumed_run_equals_uninterrupted_run(tmp_path, options):
     log_prob = gaussian(MEAN_2D, COV_2D)
     initial = torch.randn(2, 2, dtype=torch.float64, generator=seeded(14))
@@ -224,6 +268,10 @@ def test_log_density_of_the_wrong_shape_or_without_gradient_is_named():
         run_hmc(lambda x: torch.zeros(x.shape[0], dtype=x.dtype), x0, samples=1, warmup=0)
     with pytest.raises(ValueError, match="not finite at the initial"):
         run_hmc(lambda x: -(x * x).sum(-1) / x[:, 0], x0, samples=1, warmup=0)
+    with pytest.raises(ValueError, match="gradient must map positions"):
+        run_hmc(gaussian(MEAN_2D, COV_2D), x0, samples=1, warmup=0, gradient=lambda x: x.sum(-1))
+    with pytest.raises(TypeError, match="gradient must be callable"):
+        HMC(gaussian(MEAN_2D, COV_2D), gradient=torch.zeros(2))
 
 
 def test_bad_options_are_named():

@@ -57,6 +57,7 @@ def test_sample_writes_samples_diagnostics_and_figure(checkpoint, tmp_path, caps
     assert main(argv[:-4] + ["--out", str(innovations), "--precondition", "innovations"]) == 0
     report = json.loads((innovations / "diagnostics.json").read_text())
     assert report["precondition"] == "innovations" and 0.0 < report["acceptance"] <= 1.0
+    assert report["leapfrog_gradient"] == "auto"
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):

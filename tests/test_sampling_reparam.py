@@ -103,3 +103,44 @@ def test_failed_factorisation_gives_minus_inf_not_nan(walk):
     _, whitening, eps = innovations(walk, 5, chains=2)
     value = whitening(torch.cat([eps, torch.full_like(eps[:1], 1e200)]))
     assert torch.isfinite(value[:2]).all() and value[2] == -math.inf
+
+
+def test_guided_and_autograd_samplers_agree_with_exact_draws(walk):
+    """15 new steps (45 dims). Exact i.i.d. draws: ``eps ~ N(0, I)`` pushed through the
+    transform. HMC whose leapfrog follows ``-eps`` (the Metropolis test on the honest density)
+    and HMC differentiating the honest density agree with them in means and sds."""
+    model = model_of(walk)
+    target = TrajectoryTarget(model, 15)
+    whitening = InnovationWhitening(target)
+    eps = torch.randn(4 * 200, target.dim, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
+    exact = whitening.to_target(eps).reshape(4, 200, target.dim)
+    for gradient in ("analytic", "autograd"):
+        run = sample_trajectories(model, 15, samples=150, chains=4, warmup=40, n_steps=5, precondition="innovations",
+                                  leapfrog_gradient=gradient, generator=torch.Generator().manual_seed(10))
+        summary = run.summary()
+        assert summary["rhat_max"] < 1.05 and summary["acceptance"] > 0.6, gradient
+        check = agreement(run.chains.reshape(4, 150, target.dim), exact)
+        assert check["z_max"] < 4.5 and abs(math.log(check["sd_ratio_worst"])) < 0.3, (gradient, check)
+
+
+def test_analytic_leapfrog_gradient_needs_innovations(walk):
+    with pytest.raises(ValueError, match="needs precondition='innovations'"):
+        sample_trajectories(model_of(walk), 3, samples=1, precondition="laplace", leapfrog_gradient="analytic")
+    with pytest.raises(ValueError, match="leapfrog_gradient must be one of"):
+        sample_trajectories(model_of(walk), 3, samples=1, leapfrog_gradient="numeric")
+
+
+def test_exact_draws_have_the_reference_one_step_predictive(walk):
+    """For T = 1 the exact draws are N(reference mean, reference variance): K-S on each coordinate."""
+    from scipy import stats
+
+    from torch_gpdm.sampling import exact_trajectories
+
+    X = walk["X"]
+    mean, var = ref.one_step(X, walk["segments"], walk["modelType"], walk["thetad"], X[-1], X[-2])
+    draws = exact_trajectories(TrajectoryTarget(model_of(walk), 1), 2000, generator=torch.Generator().manual_seed(11))
+    assert draws.shape == (2000, 1, 3)
+    for j in range(3):
+        assert stats.kstest(draws[:, 0, j].numpy(), stats.norm(mean[0][j], math.sqrt(var[0])).cdf).pvalue > 1e-3
+    with pytest.raises(ValueError, match="count"):
+        exact_trajectories(TrajectoryTarget(model_of(walk), 1), 0)

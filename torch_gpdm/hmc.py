@@ -76,16 +76,34 @@ def value_and_grad(log_prob: LogProb, x: torch.Tensor) -> tuple[torch.Tensor, to
     return torch.cat(values), torch.cat(grads)
 
 
+def value_only(log_prob: LogProb, x: torch.Tensor) -> torch.Tensor:
+    """``log_prob(x)`` ``(C,)`` without autograd (the Metropolis test of a guided kernel); a
+    numerical failure is retried chain by chain, and chains that still fail get ``-inf``."""
+    try:
+        with torch.no_grad():
+            value = log_prob(x.detach())
+    except (GPDMNumericalError, torch.linalg.LinAlgError):
+        if x.shape[0] == 1:
+            return torch.full(x.shape[:1], -math.inf, dtype=x.dtype, device=x.device)
+        return torch.cat([value_only(log_prob, row) for row in x.split(1)])
+    _check_value(value, x)
+    return value.detach()
+
+
+def _check_value(value, x: torch.Tensor) -> None:
+    if not isinstance(value, torch.Tensor) or value.shape != x.shape[:1]:
+        shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+        raise ValueError(
+            f"log_prob must map positions (C, d) = {tuple(x.shape)} to a (C,) = ({x.shape[0]},) tensor "
+            f"of log-densities, one per chain; got {shape}"
+        )
+
+
 def _value_and_grad(log_prob: LogProb, x: torch.Tensor):
     x = x.detach().requires_grad_(True)
     with torch.enable_grad():
         value = log_prob(x)
-        if not isinstance(value, torch.Tensor) or value.shape != x.shape[:1]:
-            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
-            raise ValueError(
-                f"log_prob must map positions (C, d) = {tuple(x.shape)} to a (C,) = ({x.shape[0]},) tensor "
-                f"of log-densities, one per chain; got {shape}"
-            )
+        _check_value(value, x)
         if not value.requires_grad:
             raise ValueError("log_prob's value does not depend on x through autograd: HMC needs its gradient")
         (grad,) = torch.autograd.grad(value.sum(), x)
@@ -175,6 +193,13 @@ class HMC:
         step_size_jitter: each transition scales the step size by ``U(1-j, 1+j)``.
         max_energy_error: a proposal whose energy error exceeds this counts as a divergence.
         min_step_size: a step size below this after adaptation triggers a :class:`SamplerWarning`.
+        gradient: ``x (C, d) -> (C, d)``, the force the leapfrog follows instead of autograd's
+            gradient of ``log_prob``: the analytic gradient of a density known to equal (or to
+            approximate) the target, e.g. ``-x`` where the target is a standard normal. The
+            Metropolis test still evaluates ``log_prob`` itself (once per transition, without
+            autograd), and the leapfrog stays volume preserving and reversible for any force that
+            depends on the position only, so the chain samples ``log_prob`` exactly either way; a
+            poor guide only lowers the acceptance (Neal 2011, section 5.5; Rasmussen 2003).
     """
 
     def __init__(
@@ -191,6 +216,7 @@ class HMC:
         step_size_jitter: float = 0.2,
         max_energy_error: float = 1000.0,
         min_step_size: float = 1e-8,
+        gradient: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ):
         if not callable(log_prob):
             raise TypeError(f"log_prob must be callable x (C, d) -> (C,), got {type(log_prob).__name__}")
@@ -205,6 +231,8 @@ class HMC:
         low, high = accept_band
         if not 0.0 < low < high < 1.0:
             raise ValueError(f"accept_band must be (low, high) with 0 < low < high < 1, got {accept_band!r}")
+        if gradient is not None and not callable(gradient):
+            raise TypeError(f"gradient must be callable x (C, d) -> (C, d), got {type(gradient).__name__}")
         if not 0.0 <= step_size_jitter < 1.0:
             raise ValueError(f"step_size_jitter must be in [0, 1), got {step_size_jitter!r}")
         self.log_prob = log_prob
@@ -218,9 +246,36 @@ class HMC:
         self.step_size_jitter = float(step_size_jitter)
         self.max_energy_error = float(max_energy_error)
         self.min_step_size = float(min_step_size)
+        self.gradient = gradient
 
     def _grad_fn(self, x):
-        return value_and_grad(self.log_prob, x)
+        """What the leapfrog evaluates: ``(log p, grad)``; with a guide ``gradient`` the value is
+        a placeholder (zeros) and the true ``log p`` is computed at the end point only."""
+        if self.gradient is None:
+            return value_and_grad(self.log_prob, x)
+        return torch.zeros(x.shape[:1], dtype=x.dtype, device=x.device), self._guide(x)
+
+    def _guide(self, x):
+        with torch.no_grad():
+            grad = self.gradient(x.detach())
+        if not isinstance(grad, torch.Tensor) or grad.shape != x.shape:
+            shape = tuple(grad.shape) if isinstance(grad, torch.Tensor) else type(grad).__name__
+            raise ValueError(f"gradient must map positions (C, d) = {tuple(x.shape)} to (C, d); got {shape}")
+        return grad.detach()
+
+    def _evaluate(self, x):
+        """``(log p (C,), leapfrog gradient (C, d))`` at ``x``."""
+        if self.gradient is None:
+            return value_and_grad(self.log_prob, x)
+        return value_only(self.log_prob, x), self._guide(x)
+
+    def _trajectory(self, x, momentum, step, n_steps, inverse_mass, log_prob, grad):
+        """Leapfrog from ``x``; the end point's ``log_prob`` is the target's (guided or not)."""
+        end = leapfrog(x, momentum, self._grad_fn, step, n_steps, inverse_mass=inverse_mass,
+                       log_prob=log_prob, grad=grad)
+        if self.gradient is not None:
+            end = end._replace(log_prob=value_only(self.log_prob, end.position))
+        return end
 
     # ---------------------------------------------------------------- setup
     def setup(self, initial: torch.Tensor, *, warmup: int, generator: torch.Generator | None = None) -> HMCState:
@@ -238,7 +293,7 @@ class HMC:
             raise ValueError(f"warmup must be a non-negative integer, got {warmup!r}")
         generator = generator if generator is not None else torch.Generator(device=initial.device)
         position = initial.detach().clone()
-        log_prob, grad = self._grad_fn(position)
+        log_prob, grad = self._evaluate(position)
         bad = (~(torch.isfinite(log_prob) & torch.isfinite(grad).all(-1))).nonzero().flatten().tolist()
         if bad:
             raise ValueError(
@@ -292,8 +347,7 @@ class HMC:
         for _ in range(max_tries):
             momentum = self._momentum(position, inverse_mass, generator)
             start = hamiltonian(log_prob, momentum, inverse_mass)
-            end = leapfrog(position, momentum, self._grad_fn, step, 1, inverse_mass=inverse_mass,
-                           log_prob=log_prob, grad=grad)
+            end = self._trajectory(position, momentum, step, 1, inverse_mass, log_prob, grad)
             delta = start - hamiltonian(end.log_prob, end.momentum, inverse_mass)
             delta = torch.where(end.finite & torch.isfinite(delta), delta, torch.full_like(delta, -math.inf))
             above = delta > math.log(0.5)
@@ -317,8 +371,7 @@ class HMC:
         momentum = self._momentum(x, state.inverse_mass, generator)
         log_u = torch.log(torch.rand(lp.shape, dtype=lp.dtype, device=lp.device, generator=generator))
         start = hamiltonian(lp, momentum, state.inverse_mass)
-        end = leapfrog(x, momentum, self._grad_fn, step, self.n_steps, inverse_mass=state.inverse_mass,
-                       log_prob=lp, grad=grad)
+        end = self._trajectory(x, momentum, step, self.n_steps, state.inverse_mass, lp, grad)
         energy_error = hamiltonian(end.log_prob, end.momentum, state.inverse_mass) - start
         diverged = ~end.finite | ~torch.isfinite(energy_error) | (energy_error > self.max_energy_error)
         energy_error = torch.where(diverged, torch.full_like(energy_error, math.inf), energy_error)

@@ -15,6 +15,10 @@ the data (the density's funnel, which collapses HMC's step size in ``x``) is div
 :class:`InnovationWhitening` evaluates the target in ``eps`` honestly, as
 ``log p(x(eps)) + log|dx/deps|`` with ``log p`` from the target's own (Schur complement)
 code, so HMC samples the trajectory density even if the factorisation argument were wrong.
+Differentiating that through the ``T``-step recursion costs 12-15x the plain target's gradient;
+since the result is ``-eps`` wherever the argument holds, HMC's leapfrog may follow
+:meth:`InnovationWhitening.gradient` instead and keep the honest density for its Metropolis test
+only (``HMC(gradient=...)``): still exact, and one density evaluation per transition.
 """
 
 from __future__ import annotations
@@ -41,6 +45,13 @@ class InnovationWhitening:
     def __call__(self, eps: torch.Tensor) -> torch.Tensor:
         flat, log_jacobian = self.transform(eps)
         return self.target(flat) + log_jacobian
+
+    @staticmethod
+    def gradient(eps: torch.Tensor) -> torch.Tensor:
+        """The target's gradient in ``eps`` if the factorisation holds (a standard normal's,
+        ``-eps``): the leapfrog's guide in :func:`~torch_gpdm.sampling.sample_trajectories`,
+        whose Metropolis test still evaluates the honest density (:meth:`__call__`)."""
+        return -eps
 
     def to_target(self, eps: torch.Tensor) -> torch.Tensor:
         """``(..., T*q)`` innovations -> flattened trajectories ``(..., T*q)``."""

@@ -32,6 +32,7 @@ from .reparam import InnovationWhitening
 
 LOG_2PI = math.log(2.0 * math.pi)
 PRECONDITIONERS = ("laplace", "innovations", None)
+LEAPFROG_GRADIENTS = ("auto", "autograd", "analytic")
 
 
 def require_dynamics(model, what: str = "trajectory sampling") -> None:
@@ -221,6 +222,24 @@ class LaplaceWhitening:
         return (x - self.centre) @ self.root_inverse.T
 
 
+def exact_trajectories(target: TrajectoryTarget, count: int, *, generator: torch.Generator | None = None,
+                       chunk: int = 500) -> torch.Tensor:
+    """``count`` independent exact draws ``(count, T, q)`` of a trajectory density: standard normal
+    innovations pushed through the exact transform of :mod:`~torch_gpdm.reparam` (the density
+    factors in time order, so this is the ancestral sampler of the GP dynamics). No Markov chain:
+    the ground truth that :func:`~torch_gpdm.diagnostics.ess_against_exact` scores samplers
+    against. Rows go through the ``T``-step recursion ``chunk`` at a time (it holds
+    ``(chunk, T, T)`` buffers)."""
+    if isinstance(count, bool) or int(count) != count or count < 1:
+        raise ValueError(f"count must be a positive integer, got {count!r}")
+    whitening = InnovationWhitening(target)
+    eps = torch.randn(int(count), target.dim, dtype=target.start.dtype, device=target.start.device,
+                      generator=generator)
+    with torch.no_grad():
+        flat = torch.cat([whitening.to_target(rows) for rows in eps.split(chunk)])
+    return target.unflatten(flat)
+
+
 @dataclass
 class TrajectorySamples:
     """Sampled trajectories and their projections.
@@ -282,6 +301,7 @@ def sample_trajectories(
     start=None,
     init_jitter: float = 0.0,
     precondition: str | None = "laplace",
+    leapfrog_gradient: str = "auto",
     generator: torch.Generator | None = None,
     state: HMCState | None = None,
     progress: bool = False,
@@ -306,6 +326,12 @@ def sample_trajectories(
             (:class:`~torch_gpdm.reparam.InnovationWhitening`: an exact bijection in which the
             target is a standard normal, so long trajectories mix); ``None`` moves the latents
             themselves, as the original code did.
+        leapfrog_gradient: what the leapfrog follows: ``"autograd"`` differentiates the density
+            HMC samples; ``"analytic"`` (innovations only) follows the standard normal's gradient
+            ``-eps`` that the density has in innovations, and evaluates the honest density once
+            per transition for the Metropolis test (exact either way, see ``HMC(gradient=...)``;
+            one forward recursion per transition instead of ``n_steps`` differentiated ones);
+            ``"auto"``: analytic with innovations, autograd otherwise.
         generator: source of randomness (seed it for reproducibility).
         state: a previous ``result.state`` to continue that run (same model, steps, start).
         progress: show a progress bar.
@@ -322,6 +348,11 @@ def sample_trajectories(
     generator = generator if generator is not None else torch.Generator(device=model.X.device).manual_seed(0)
     if precondition not in PRECONDITIONERS:
         raise ValueError(f"precondition must be one of {PRECONDITIONERS}, got {precondition!r}")
+    if leapfrog_gradient not in LEAPFROG_GRADIENTS:
+        raise ValueError(f"leapfrog_gradient must be one of {LEAPFROG_GRADIENTS}, got {leapfrog_gradient!r}")
+    if leapfrog_gradient == "analytic" and precondition != "innovations":
+        raise ValueError("leapfrog_gradient='analytic' needs precondition='innovations' (only there is the "
+                         "density's gradient known in closed form)")
     initial = target.flatten(target.mean_prediction).expand(int(chains), target.dim).clone()
     if init_jitter:
         initial = initial + init_jitter * torch.randn(initial.shape, dtype=initial.dtype, device=initial.device,
@@ -335,6 +366,8 @@ def sample_trajectories(
     elif precondition == "innovations":
         whitening = InnovationWhitening(target)
         density, initial = whitening, whitening.from_target(initial)
+        if leapfrog_gradient in ("auto", "analytic"):
+            hmc_options.setdefault("gradient", whitening.gradient)
     if precondition is not None:
         def to_latents(z):
             return target.unflatten(whitening.to_target(z))

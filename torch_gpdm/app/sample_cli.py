@@ -44,7 +44,8 @@ def cmd_sample(args) -> int:
     per_chain = math.ceil(args.samples / chains)
     generator = torch.Generator(device=model.X.device).manual_seed(args.seed)
     options = {"adapt_step_size": args.adapt, "adapt_mass": args.adapt_mass,
-               "precondition": None if args.precondition == "none" else args.precondition}
+               "precondition": None if args.precondition == "none" else args.precondition,
+               "leapfrog_gradient": args.leapfrog_gradient}
     result = sample_trajectories(model, args.steps, per_chain, chains=chains, warmup=args.warmup,
                                  n_steps=args.leapfrog, generator=generator, progress=args.progress, **options)
     out = Path(args.out)
@@ -52,7 +53,7 @@ def cmd_sample(args) -> int:
     report = result.summary()
     report.update(model=str(args.model), seed=args.seed, warmup=args.warmup, leapfrog=args.leapfrog,
                   adapt_step_size=args.adapt, adapt_mass=args.adapt_mass, precondition=args.precondition,
-                  torch_gpdm_version=__version__)
+                  leapfrog_gradient=args.leapfrog_gradient, torch_gpdm_version=__version__)
     write_trajectory(out / "samples.csv", model, result.latents)
     _save_npz(out / "samples.npz", latents=result.latents, obs_mean=result.obs_mean, obs_var=result.obs_var,
               mean_prediction=result.mean_prediction, start=result.start)
@@ -90,6 +91,10 @@ def register(commands) -> None:
                         help="sample in coordinates whitened at the mode (default), in the GP's standardised "
                              "innovations (exact; mixes on long trajectories, use a short --leapfrog such as 3), "
                              "or move the latents themselves as the original code did")
+    parser.add_argument("--leapfrog-gradient", choices=("auto", "analytic", "autograd"), default="auto",
+                        help="what the leapfrog follows: with innovations, the density's analytic gradient "
+                             "there (auto/analytic: one density evaluation per transition, still exact) or "
+                             "autograd through the transform (12-15x dearer per leapfrog step)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
     parser.set_defaults(run=cmd_sample)
