@@ -9,15 +9,23 @@ emcee's own autocorrelation-time ESS is printed too. Wall time includes warm-up 
 
 HMC moves in the GP's standardised innovations by default (``--precondition innovations``,
 :mod:`torch_gpdm.reparam`: an exact bijection in which the target is a standard normal; its
-log-density and gradient are computed through the change of variables, log-Jacobian included).
+log-density is computed through the change of variables, log-Jacobian included). Its leapfrog
+follows the density's analytic gradient there, ``-eps`` (``--leapfrog-gradient analytic``, the
+default: one honest density evaluation per transition, for the Metropolis test, which keeps the
+chain exact), or differentiates the honest density by autograd (``autograd``: 12-15x dearer).
 emcee gets its recommended >= 2 d walkers on the untransformed density (its cheapest evaluation)
 and the same wall-clock budget as HMC (``--emcee-seconds``, default HMC's time), or, with
 ``--emcee-coordinates innovations``, the same coordinates as HMC.
 
-emcee in 300 dimensions mixes slowly: its ESS from a short run is an over-estimate (the
-autocorrelation time is under-estimated), which favours emcee here. A speed-up is printed only
-when both runs have split R-hat < 1.1 (otherwise ``speedup`` is null: an ESS from unmixed
-chains counts their starting points).
+emcee in 300 dimensions mixes slowly, and the usual ESS estimators need mixed chains: on an
+unmixed ensemble Stan's ESS counts the walkers' starting points (about half the walker count)
+and emcee's autocorrelation time is under-estimated. So both runs are also scored against
+ground truth: ``--exact`` independent exact draws (standard normal innovations pushed through
+the exact transform) give each run's ESS from the errors of its means and second moments
+(:func:`torch_gpdm.diagnostics.ess_against_exact`), which needs no mixing assumption.
+``speedup`` is the ratio of those ESS per second; ``speedup_stan`` the ratio of Stan's ESS per
+second, printed only when both runs have split R-hat < 1.1. Give emcee more time with
+``--emcee-seconds``.
 """
 
 from __future__ import annotations
@@ -33,7 +41,11 @@ from _common import SHARED_DATA, emit, require
 from torch_gpdm import GPDM, diagnostics
 from torch_gpdm.ensemble import run_emcee
 from torch_gpdm.reparam import InnovationWhitening
-from torch_gpdm.sampling import TrajectoryTarget, sample_trajectories
+from torch_gpdm.sampling import (
+    TrajectoryTarget,
+    exact_trajectories,
+    sample_trajectories,
+)
 
 #: the split R-hat below which a run's ESS is trusted
 RHAT_OK = 1.1
@@ -57,27 +69,39 @@ def main() -> None:
     parser.add_argument("--step-size", type=float, default=0.25,
                         help="HMC's initial step size, then adapted (a standard normal in d = 300 needs ~d^-1/4)")
     parser.add_argument("--precondition", default="innovations", choices=["innovations", "laplace", "none"])
+    parser.add_argument("--leapfrog-gradient", default="auto", choices=["auto", "analytic", "autograd"],
+                        help="what HMC's leapfrog follows (auto: analytic in innovations, else autograd)")
     parser.add_argument("--walkers", type=int, default=0, help="emcee walkers (default 2 T q + 2)")
     parser.add_argument("--emcee-seconds", type=float, default=0.0,
                         help="emcee's wall-clock budget (default: as long as HMC took)")
     parser.add_argument("--emcee-coordinates", default="latents", choices=["latents", "innovations"])
+    parser.add_argument("--exact", type=int, default=4000, help="exact draws for the ground truth")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     model = reference_model()
+
+    target = TrajectoryTarget(model, args.steps)
+    begin = time.perf_counter()
+    exact = exact_trajectories(target, args.exact, generator=torch.Generator().manual_seed(args.seed + 1))
+    exact = target.flatten(exact)
+    emit("trajectory_exact", steps=args.steps, dims=target.dim, draws=args.exact, seconds=time.perf_counter() - begin)
 
     generator = torch.Generator().manual_seed(args.seed)
     precondition = None if args.precondition == "none" else args.precondition
     hmc = sample_trajectories(model, args.steps, args.samples, chains=args.chains, warmup=args.warmup,
                               n_steps=args.leapfrog, step_size=args.step_size, adapt_mass=precondition != "innovations",
-                              precondition=precondition, generator=generator)
+                              precondition=precondition, leapfrog_gradient=args.leapfrog_gradient,
+                              generator=generator)
     hmc_report = hmc.summary()
+    hmc_exact = diagnostics.ess_against_exact(hmc.chains.flatten(2), exact)
     emit("trajectory_hmc", steps=args.steps, dims=args.steps * model.latent_dim, chains=args.chains,
          warmup=args.warmup, samples=args.samples, leapfrog=args.leapfrog, precondition=args.precondition,
+         leapfrog_gradient=args.leapfrog_gradient,
          step_size=float(np.mean(hmc_report["step_size"])),
          **{k: hmc_report[k] for k in ("acceptance", "divergences", "ess_min", "ess_median", "rhat_max", "seconds",
-                                       "ess_per_second")})
+                                       "ess_per_second")},
+         ess_vs_exact=hmc_exact, ess_vs_exact_per_second=hmc_exact["ess"] / hmc_report["seconds"])
 
-    target = TrajectoryTarget(model, args.steps)
     walkers = args.walkers or 2 * target.dim + 2
     centre = target.flatten(target.mean_prediction)
     # a small ball around the mean prediction, about the size of the one-step noise
@@ -106,19 +130,22 @@ def main() -> None:
             ens.samples = torch.cat([whitening.to_target(rows) for rows in flat.split(1024)]).reshape(
                 ens.samples.shape)
     ens_report = diagnostics.summarize(ens.samples, seconds=ens.seconds)
+    ens_exact = diagnostics.ess_against_exact(ens.samples, exact)
     emcee_ess = float(walkers * ens.samples.shape[1] / np.max(ens.autocorr_time()))
     emit("trajectory_emcee", steps=args.steps, dims=target.dim, walkers=walkers, burn=total // 2,
          samples=int(ens.samples.shape[1]), coordinates=args.emcee_coordinates, acceptance=float(ens.acceptance.mean()), ess_min=ens_report["ess_min"],
          ess_median=ens_report["ess_median"], rhat_max=ens_report["rhat_max"], emcee_autocorr_ess_min=emcee_ess,
-         seconds=ens.seconds, ess_per_second=ens_report["ess_min"] / ens.seconds)
-    best_emcee = max(ens_report["ess_min"], emcee_ess) / ens.seconds
-    # An ESS from chains that have not mixed (R-hat > 1.1) counts the starting points, not the
-    # target: no speed-up is claimed unless both samplers pass.
+         seconds=ens.seconds, ess_per_second=ens_report["ess_min"] / ens.seconds, ess_vs_exact=ens_exact,
+         ess_vs_exact_per_second=ens_exact["ess"] / ens.seconds)
+    # Stan's ESS from chains that have not mixed (R-hat > 1.1) counts their starting points: its
+    # ratio is printed only when both samplers pass; the ratio against exact draws always is.
     mixed = {"hmc": hmc_report["rhat_max"] < RHAT_OK, "emcee": ens_report["rhat_max"] < RHAT_OK}
-    speedup = hmc_report["ess_per_second"] / best_emcee if all(mixed.values()) else None
-    emit("trajectory_hmc_vs_emcee", steps=args.steps, hmc_ess_per_second=hmc_report["ess_per_second"],
-         emcee_ess_per_second=best_emcee, hmc_mixed=mixed["hmc"], emcee_mixed=mixed["emcee"], speedup=speedup,
-         target_speedup=10.0)
+    best_emcee = max(ens_report["ess_min"], emcee_ess) / ens.seconds
+    speedup_stan = hmc_report["ess_per_second"] / best_emcee if all(mixed.values()) else None
+    hmc_rate, emcee_rate = hmc_exact["ess"] / hmc_report["seconds"], ens_exact["ess"] / ens.seconds
+    emit("trajectory_hmc_vs_emcee", steps=args.steps, hmc_ess_vs_exact_per_second=hmc_rate,
+         emcee_ess_vs_exact_per_second=emcee_rate, speedup=hmc_rate / emcee_rate if emcee_rate > 0 else None,
+         hmc_mixed=mixed["hmc"], emcee_mixed=mixed["emcee"], speedup_stan=speedup_stan, target_speedup=10.0)
 
 
 if __name__ == "__main__":

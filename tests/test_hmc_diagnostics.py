@@ -81,3 +81,31 @@ def test_event_shape_is_kept_and_frozen_dimensions_are_reported():
 def test_bad_draws_are_named(bad, match):
     with pytest.raises(ValueError, match=match):
         effective_sample_size(bad)
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.8])
+def test_ess_against_exact_draws_matches_the_analytic_value(phi):
+    """Many coordinates average out the chi-square noise of a single squared error."""
+    from torch_gpdm.diagnostics import ess_against_exact
+
+    draws = ar1(phi, chains=4, draws=500, dims=400, seed=4)
+    exact = torch.from_numpy(np.random.default_rng(5).standard_normal((20000, 400)))
+    expected = 4 * 500 * (1 - phi) / (1 + phi)
+    expected_squares = 4 * 500 * (1 - phi**2) / (1 + phi**2)  # x^2 of a Gaussian AR(1) has lag-1 correlation phi^2
+    scores = ess_against_exact(draws, exact)
+    assert 0.8 < scores["mean"] / expected < 1.25, scores
+    assert 0.8 < scores["second_moment"] / expected_squares < 1.25, scores
+
+
+def test_ess_against_exact_draws_scores_a_run_stuck_near_its_start_low():
+    """Chains that never left a small ball around the true mean: the mean looks good, the second
+    moment gives them away (Stan's ESS of such a run counts its starting points)."""
+    from torch_gpdm.diagnostics import ess_against_exact
+
+    rng = np.random.default_rng(6)
+    stuck = torch.from_numpy(0.05 * rng.standard_normal((50, 1, 100)) + 0.001 * rng.standard_normal((50, 40, 100)))
+    exact = torch.from_numpy(rng.standard_normal((5000, 100)))
+    scores = ess_against_exact(stuck, exact)
+    assert scores["mean"] > 50 and scores["ess"] < 5.0, scores
+    with pytest.raises(ValueError, match="event size"):
+        ess_against_exact(stuck, exact[:, :10])

@@ -122,3 +122,47 @@ def summarize(samples, *, accept_prob=None, divergences=None, seconds: float | N
         if report["ess_min"] is not None and seconds > 0:
             report["ess_per_second"] = report["ess_min"] / seconds
     return report
+
+
+def ess_against_exact(samples, exact) -> dict:
+    """Effective sample sizes read off the *errors* of a run's estimates against exact draws.
+
+    Where independent exact draws of the target exist (the trajectory density has them: standard
+    normal innovations pushed through :mod:`torch_gpdm.reparam`), a run of any sampler, mixed or
+    not, can be scored by how well it estimates the target's moments: for an estimate with
+    effective sample size ``n``, ``(estimate - truth)^2 / var = 1 / n`` on average. Averaged over
+    coordinates (and corrected for the exact draws' own error):
+
+    * ``mean``: ``1 / mean_j (m_j - m*_j)^2 / v*_j - 1 / N*`` for the means;
+    * ``second_moment``: the same for the second central moments ``(x - m*)^2``, whose variance
+      comes from the exact draws. A run that never left its starting ball can have a fine mean
+      (if it started near it) but not this;
+    * ``ess``: the smaller of the two (``inf`` when the errors are within the exact draws' own).
+
+    Unlike :func:`effective_sample_size`, this needs no assumption that the chains reached the
+    target: an unmixed run simply scores low.
+
+    Args:
+        samples: ``(C, n, ...)`` draws of the run.
+        exact: ``(N*, ...)`` independent exact draws with the same event shape.
+    """
+    draws = _as_draws(samples)
+    draws = draws.reshape(-1, draws.shape[-1])
+    truth = torch.as_tensor(exact).detach().to(torch.float64)
+    truth = truth.reshape(truth.shape[0], -1)
+    if truth.shape[1] != draws.shape[1] or truth.shape[0] < 2:
+        raise ValueError(f"exact draws must be (N*, ...) with the samples' event size {draws.shape[1]}, "
+                         f"got shape {tuple(truth.shape)}")
+    mean, var = truth.mean(0), truth.var(0)
+    moving = var > 0
+    squared = (truth - mean) ** 2
+    result = {}
+    for name, estimate, reference, spread in (
+        ("mean", draws.mean(0), mean, var),
+        ("second_moment", ((draws - mean) ** 2).mean(0), squared.mean(0), squared.var(0)),
+    ):
+        relative = ((estimate - reference) ** 2 / spread)[moving].mean()
+        excess = float(relative) - 1.0 / truth.shape[0]
+        result[name] = 1.0 / excess if excess > 0 else math.inf
+    result["ess"] = min(result["mean"], result["second_moment"])
+    return result
