@@ -31,7 +31,7 @@ from capture.synthetic_rig import ring_rig, write_session
 from kinematics import bat_wing
 from kinematics.fitting import fit_joint_angles
 from torch_gpdm import GPDM
-from torch_gpdm.app.pipeline_sources import _WING_JOINTS, detect_and_triangulate
+from torch_gpdm.app.pipeline_sources import detect_and_triangulate, wing_joint_values
 from torch_gpdm.app.tracking import TrackerSettings, track
 from torch_gpdm.synthetic import synthetic_bat_flight
 
@@ -39,19 +39,9 @@ NAME = "synthetic_end_to_end"
 
 
 def wing_angles(tree, seed: int, frames: int) -> tuple[torch.Tensor, list[str]]:
-    """Joint values ``(T, J)`` of the right wing from synthetic flight ``seed`` (about the
-    skeleton's rest pose), and the names of the joints the flight moves."""
-    flight = synthetic_bat_flight(n_frames=frames, frame_rate=120.0, seed=seed)
-    angles = np.deg2rad(flight.sequences[0])
-    channel = {name: k for k, name in enumerate(flight.channels)}
-    q = tree.zero().expand(frames, -1).clone()
-    moved = []
-    for wing, pattern in _WING_JOINTS.items():
-        joint = pattern.format(s="R")
-        values = torch.as_tensor(angles[:, channel[wing]] - angles[:, channel[wing]].mean())
-        q[:, tree.joint_index(joint)] += values
-        moved.append(joint)
-    return q, moved
+    """Joint values ``(T, J)`` of the right wing from synthetic flight ``seed`` and the names of
+    the joints the flight moves."""
+    return wing_joint_values(tree, synthetic_bat_flight(n_frames=frames, frame_rate=120.0, seed=seed), sides=("R",))
 
 
 def label_tracks(tracks: np.ndarray, truth: np.ndarray) -> np.ndarray:

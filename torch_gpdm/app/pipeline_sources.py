@@ -22,7 +22,7 @@ import torch
 
 log = logging.getLogger("torch_gpdm.pipeline")
 
-__all__ = ["SYNTHETIC", "detect_and_triangulate", "source_kind", "synthetic_markers"]
+__all__ = ["SYNTHETIC", "detect_and_triangulate", "source_kind", "synthetic_markers", "wing_joint_values"]
 
 SYNTHETIC = "synthetic"
 
@@ -54,6 +54,22 @@ def source_kind(source) -> str:
     return "markers"
 
 
+def wing_joint_values(tree, flight, sides=("R", "L")) -> tuple[torch.Tensor, list[str]]:
+    """The synthetic ``flight``'s wing channels as joint values of ``tree``: ``q (T, J)`` (zero
+    for the joints it does not move) and the names of the joints it moves. Each channel is taken
+    about its mean (the synthetic means are anatomical, not the skeleton's DH zeros)."""
+    angles = np.deg2rad(flight.sequences[0])
+    channel = {name: k for k, name in enumerate(flight.channels)}
+    q = torch.zeros(angles.shape[0], tree.n_joints, dtype=torch.float64)
+    moved = []
+    for wing, pattern in _WING_JOINTS.items():
+        values = torch.as_tensor(angles[:, channel[wing]] - angles[:, channel[wing]].mean())
+        for side in sides:
+            q[:, tree.joint_index(pattern.format(s=side))] = values
+            moved.append(pattern.format(s=side))
+    return q, moved
+
+
 def synthetic_markers(n_frames: int = 240, *, seed: int = 0, frame_rate: float = 120.0):
     """The synthetic flight as markers: ``(MarkerTrajectory, truth)`` with ``truth`` holding the
     flight's ``body_speed (T,)`` (cm/s), ``transition_frame`` and ``phase (T,)``."""
@@ -66,12 +82,7 @@ def synthetic_markers(n_frames: int = 240, *, seed: int = 0, frame_rate: float =
     angles = np.deg2rad(flight.sequences[0])
     channel = {name: k for k, name in enumerate(flight.channels)}
     tree = bat_skeleton()
-    q = torch.zeros(n_frames, tree.n_joints, dtype=torch.float64)
-    for wing, pattern in _WING_JOINTS.items():
-        # about the skeleton's rest pose: the synthetic means are anatomical, not DH zeros
-        values = torch.as_tensor(angles[:, channel[wing]] - angles[:, channel[wing]].mean())
-        for side in ("R", "L"):
-            q[:, tree.joint_index(pattern.format(s=side))] = values
+    q, _ = wing_joint_values(tree, flight)
     speed_cm = 100.0 * np.asarray(flight.meta["body_speed"])
     q[:, tree.joint_index("body_x")] = torch.as_tensor(np.concatenate([[0.0], np.cumsum(speed_cm[1:])]) / frame_rate)
     q[:, tree.joint_index("body_pitch")] = torch.as_tensor(angles[:, channel["body_pitch"]]
