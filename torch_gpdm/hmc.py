@@ -56,38 +56,43 @@ COLLAPSE_ADVICE = (
 
 
 # ------------------------------------------------------------------ evaluation
+def _chain_by_chain(evaluate, x: torch.Tensor, failed) -> tuple[torch.Tensor, ...]:
+    """``evaluate(x)`` (a tuple of per-chain tensors); a numerical failure of the whole batch (a
+    typed :class:`GPDMNumericalError`, a failed factorisation) is retried chain by chain, and a
+    chain that still fails gets ``failed(row)``. Other exceptions propagate."""
+    try:
+        return evaluate(x)
+    except (GPDMNumericalError, torch.linalg.LinAlgError):
+        if x.shape[0] == 1:
+            return failed(x)
+    parts = [_chain_by_chain(evaluate, row, failed) for row in x.split(1)]
+    return tuple(torch.cat(column) for column in zip(*parts))
+
+
+def _minus_inf(x: torch.Tensor) -> torch.Tensor:
+    return torch.full(x.shape[:1], -math.inf, dtype=x.dtype, device=x.device)
+
+
 def value_and_grad(log_prob: LogProb, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``log_prob(x)`` ``(C,)`` and its gradient ``(C, d)`` by autograd, detached.
 
-    A numerical failure of the whole batch (a typed :class:`GPDMNumericalError`, a failed
-    factorisation) is retried chain by chain; chains that still fail get ``-inf`` so that the
-    kernel rejects them. Other exceptions propagate.
+    A numerical failure of the whole batch is retried chain by chain; chains that still fail get
+    ``-inf`` (and a zero gradient) so that the kernel rejects them. Other exceptions propagate.
     """
-    try:
-        return _value_and_grad(log_prob, x)
-    except (GPDMNumericalError, torch.linalg.LinAlgError):
-        if x.shape[0] == 1:
-            return torch.full(x.shape[:1], -math.inf, dtype=x.dtype, device=x.device), torch.zeros_like(x)
-    values, grads = [], []
-    for row in x.split(1):
-        value, grad = value_and_grad(log_prob, row)
-        values.append(value)
-        grads.append(grad)
-    return torch.cat(values), torch.cat(grads)
+    return _chain_by_chain(lambda rows: _value_and_grad(log_prob, rows), x,
+                           lambda row: (_minus_inf(row), torch.zeros_like(row)))
 
 
 def value_only(log_prob: LogProb, x: torch.Tensor) -> torch.Tensor:
     """``log_prob(x)`` ``(C,)`` without autograd (the Metropolis test of a guided kernel); a
     numerical failure is retried chain by chain, and chains that still fail get ``-inf``."""
-    try:
+    def evaluate(rows):
         with torch.no_grad():
-            value = log_prob(x.detach())
-    except (GPDMNumericalError, torch.linalg.LinAlgError):
-        if x.shape[0] == 1:
-            return torch.full(x.shape[:1], -math.inf, dtype=x.dtype, device=x.device)
-        return torch.cat([value_only(log_prob, row) for row in x.split(1)])
-    _check_value(value, x)
-    return value.detach()
+            value = log_prob(rows.detach())
+        _check_value(value, rows)
+        return (value.detach(),)
+
+    return _chain_by_chain(evaluate, x, lambda row: (_minus_inf(row),))[0]
 
 
 def _check_value(value, x: torch.Tensor) -> None:
