@@ -10,7 +10,9 @@ an iterated extended-Kalman update, Jacobians by autograd) and particle
 carries the markers predicted for it from the frames before, with covariance and a gate
 (``result.in_gate``), and ``result.next_markers`` for the frame after the last;
 ``result.assign(detections)`` labels unlabeled detections with them (gating + Hungarian
-assignment, :mod:`.tracking_assign`), reporting what stayed ambiguous.
+assignment, :mod:`.tracking_assign`), reporting what stayed ambiguous; ``unlabeled=True`` tracks
+unlabeled 3-D points outright, labelling every frame so before its update (the first frame from
+the prior's poses, :mod:`.tracking_locate`).
 
 A checkpoint trained on one trial serves as the prior on another: the loaded model (its
 ``channels`` name the skeleton joints it models) is all it takes::
@@ -56,7 +58,8 @@ def load_prior(path, tree, *, map_location=None) -> GPDM:
 
 def track(markers, model: GPDM, tree, points: Sequence[str], *, method: str = "ukf",
           settings: TrackerSettings | None = None, joint_names: Sequence[str] | None = None, fixed_angles=None,
-          cameras=None, start=None, particles: int = 2000, seed: int = 0, progress: bool = False) -> TrackResult:
+          cameras=None, start=None, particles: int = 2000, seed: int = 0, progress: bool = False,
+          unlabeled: bool = False) -> TrackResult:
     """Track ``markers (T, M, 3)`` on the skeleton points ``points`` (``M``) with ``model`` as prior;
     with ``cameras`` (``C`` calibrated cameras), ``markers`` are 2-D detections ``(T, C * M, 2)``
     (marker ``m`` in camera ``c`` at ``c * M + m``; NaN: not detected) and ``start`` the first
@@ -68,6 +71,10 @@ def track(markers, model: GPDM, tree, points: Sequence[str], *, method: str = "u
         settings: noise levels and gate (:class:`TrackerSettings`).
         joint_names, fixed_angles: see :class:`MarkerMeasurement`.
         particles, seed: for the particle filter.
+        unlabeled: ``markers`` are unlabeled 3-D points ``(T, N, 3)`` (any order, clutter
+            allowed, NaN rows as padding): each frame is labelled by the tracker's prediction
+            (gating + Hungarian), the first by the prior's poses; ``result.labelled(markers)``
+            puts them in marker order.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -80,4 +87,4 @@ def track(markers, model: GPDM, tree, points: Sequence[str], *, method: str = "u
         tracker = IteratedTracker(measurement, model, settings)
     else:
         tracker = ParticleTracker(measurement, model, settings, particles=particles, seed=seed)
-    return tracker.track(markers, start=start, progress=progress)
+    return tracker.track(markers, start=start, progress=progress, unlabeled=unlabeled)

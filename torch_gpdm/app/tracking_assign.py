@@ -4,7 +4,8 @@ Each predicted observation (mean and covariance, :class:`~.tracking_state.TrackR
 detections (squared Mahalanobis distance at most the gate); the one-to-one assignment minimising
 the summed distance over gated pairs is the Hungarian solution (``scipy.optimize``). What stays
 ambiguous is reported: markers whose gate holds more than one detection, and detections inside
-more than one gate.
+more than one gate. :class:`FrameLabels` keeps those labels frame by frame while a tracker runs
+on unlabeled points (``track(..., unlabeled=True)``).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["Assignment", "assign_detections"]
+__all__ = ["Assignment", "FrameLabels", "assign_detections"]
 
 #: cost of a pair outside the gate: never chosen over any gated pair set
 _OUTSIDE = 1e12
@@ -69,3 +70,152 @@ def assign_detections(mean: torch.Tensor, cov: torch.Tensor, detections, gate: f
         ambiguous_markers=np.nonzero(inside.sum(1) > 1)[0].tolist(),
         ambiguous_detections=np.nonzero(inside.sum(0) > 1)[0].tolist(),
     )
+
+
+def _aligned_assignment(mean: torch.Tensor, cov: torch.Tensor, points: torch.Tensor, gate: float,
+                        noise: float = 0.0, iterations: int = 8) -> tuple[Assignment, np.ndarray]:
+    """:func:`assign_detections` after moving the predictions rigidly onto the points.
+
+    The predictions of one body share its pose error (an unknown velocity shifts them all),
+    which per-marker gates cannot see: a shift of the marker spacing swaps neighbours, and a
+    gate wide enough for the shift takes in clutter. So the predictions are first aligned to the
+    points (robust ICP on one-to-one pairs, the pair weight's scale shrinking from three predicted
+    standard deviations to a third of the markers' typical spacing), and the aligned predictions are
+    gated and assigned with the predicted covariances less the part all markers share (the
+    alignment took it out), down to a floor ``s^2`` (``s``: the residual spread after the
+    alignment, at least the measurement ``noise``). Fewer than 3 markers or points: the plain
+    assignment. Also returns ``close (K,)``: the pairs that the floor alone, ``s^2 I``, gates in
+    (the ones the alignment explains by itself).
+    """
+    from .tracking_locate import weighted_rigid
+
+    if mean.shape[0] < 3 or points.shape[0] < 3:
+        found = assign_detections(mean, cov, points, gate)
+        return found, found.detection_of >= 0
+    spread = float(torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1).div(3).sqrt().median())
+    spacing = torch.cdist(mean, mean) + torch.diag(torch.full_like(mean[:, 0], float("inf")))
+    finest = min(spread, float(spacing.min(-1).values.median()) / 3)
+    moved = mean
+    for scale in np.geomspace(3 * spread, finest, iterations):
+        # one-to-one pairs (a truncated cost lets clutter and missing markers go unpaired):
+        # nearest points would let neighbours crowd onto one point and lock in a wrong shift
+        d2 = (torch.cdist(moved, points) ** 2).cpu().numpy()
+        rows, cols = linear_sum_assignment(np.minimum(d2, (3 * scale) ** 2))
+        nearest = torch.cdist(moved, points).argmin(-1).cpu().numpy()
+        nearest[rows] = cols
+        nearest = torch.as_tensor(nearest, device=mean.device)
+        distance = (moved - points[nearest]).norm(dim=-1)
+        weight = 1.0 / (1.0 + (distance / scale) ** 2) ** 2
+        rotation, translation = weighted_rigid(mean[None], points[nearest][None], weight[None])
+        moved = mean @ rotation[0].T + translation[0]
+    distance = torch.cdist(moved, points).min(-1).values
+    weight = 1.0 / (1.0 + (distance / finest) ** 2) ** 2
+    residual = float(((weight * distance**2).sum() / (3 * weight.sum())).sqrt())
+    floor = min(spread, max(residual, noise, 1e-3 * finest)) ** 2
+    # the alignment took out the part of the predicted covariance every marker shares (at most
+    # the smallest eigenvalue over the markers); what each marker has beyond it stays
+    shared = max(float(torch.linalg.eigvalsh(cov)[:, 0].min()) - floor, 0.0)
+    eye = torch.eye(3, dtype=mean.dtype, device=mean.device)
+    found = assign_detections(moved, cov - shared * eye, points, gate)
+    have = found.detection_of >= 0
+    close = np.zeros(mean.shape[0], dtype=bool)
+    pair = points[torch.as_tensor(found.detection_of[have], device=mean.device)] - moved[torch.as_tensor(have)]
+    close[have] = ((pair**2).sum(-1) / floor <= gate).cpu().numpy()
+    return found, close
+
+
+class FrameLabels:
+    """Labels of unlabeled 3-D points, frame by frame, as a tracker assigns them.
+
+    ``point_of (T, M)``: the row of frame ``t``'s points labelled as marker ``m`` (``-1``:
+    none); per frame, how many markers' gates held more than one point (in the last pass) and
+    how many points went to no marker.
+    """
+
+    def __init__(self, n_frames: int, n_markers: int, noise: float = 0.0):
+        self.noise = noise
+        self.point_of = np.full((n_frames, n_markers), -1)
+        self.ambiguous = np.zeros(n_frames, dtype=int)
+        self.unassigned = np.zeros(n_frames, dtype=int)
+        self.start = None
+        self.shapes = None  # the prior's marker shapes (K, M, 3), once the first frame was located
+        self.relocated = np.zeros(n_frames, dtype=bool)
+
+    def locate(self, measurement, model, points: torch.Tensor) -> torch.Tensor:
+        """The first frame's markers ``(M, 3)`` from its points ``(N, 3)``, placed on the prior's
+        training poses (:func:`~.tracking_locate.locate_markers`)."""
+        from .tracking_locate import locate_markers
+
+        finite = torch.isfinite(points).all(-1)
+        latents = model.X.detach()
+        picks = torch.linspace(0, latents.shape[0] - 1, min(48, latents.shape[0]), device=latents.device).round().long()
+        self.shapes = measurement.local(latents[picks])
+        self.start = locate_markers(self.shapes, points[finite])
+        return self.start.markers
+
+    def assign(self, t: int, points: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor, gate: float,
+               among: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frame ``t``'s points ``(N, 3)`` (NaN rows: none) labelled by the predicted markers
+        ``mean (M, 3)``, ``cov (M, 3, 3)``.
+
+        ``among (M,)`` bool: the markers to label now (default all); the others keep the labels
+        an earlier call gave them this frame, and their points are not offered again.
+        Returns ``labelled (M, 3)`` (NaN: no point) and ``sure (M,)``: the markers labelled now
+        whose gate held only their point, a point in no other gate, and (first pass) close
+        enough that the alignment alone explains it.
+        """
+        m = mean.shape[0]
+        among = torch.ones(m, dtype=torch.bool) if among is None else torch.as_tensor(among).cpu()
+        self.point_of[t, among.numpy()] = -1
+        taken = set(self.point_of[t][self.point_of[t] >= 0].tolist())
+        finite = torch.isfinite(points).all(-1).cpu().numpy()
+        rows = np.array([r for r in np.nonzero(finite)[0] if r not in taken], dtype=int)
+        markers = np.nonzero(among.numpy())[0]
+        sure = torch.zeros(m, dtype=torch.bool)
+        if rows.size and markers.size:
+            index = torch.as_tensor(markers, device=mean.device)
+            offered = points[torch.as_tensor(rows, device=mean.device)]
+            # a first pass aligns the predictions (their shared pose error); a later one starts
+            # from a state the clear labels refined, and a few markers would align onto clutter
+            if taken:
+                found = assign_detections(mean[index], cov[index], offered, gate)
+                close = found.detection_of >= 0
+            else:
+                found, close = _aligned_assignment(mean[index], cov[index], offered, gate, self.noise)
+                have = found.detection_of >= 0
+                if self.shapes is not None and have.sum() >= 3 and close.sum() < have.sum() / 2:
+                    # the prediction explains too few pairs (the second frame, whose velocity
+                    # is unknown, or a track gone astray): label the frame afresh
+                    from .tracking_locate import locate_markers
+
+                    located = locate_markers(self.shapes, offered)
+                    found = Assignment(located.point_of, np.where(located.point_of >= 0, 0.0, np.nan),
+                                       [], [], [])
+                    close = located.point_of >= 0
+                    self.relocated[t] = True
+            have = found.detection_of >= 0
+            self.point_of[t, markers[have]] = rows[found.detection_of[have]]
+            clear = have & close
+            clear[found.ambiguous_markers] = False
+            clear &= ~np.isin(found.detection_of, found.ambiguous_detections)
+            sure[torch.as_tensor(markers[clear])] = True
+            self.ambiguous[t] = len(found.ambiguous_markers)
+            self.unassigned[t] = len(found.unassigned)
+        else:
+            self.unassigned[t] = rows.size
+        return self.labelled(t, points), sure.to(mean.device)
+
+    def labelled(self, t: int, points: torch.Tensor) -> torch.Tensor:
+        """Frame ``t``'s points in marker order ``(M, 3)`` by the labels given so far."""
+        out = torch.full((self.point_of.shape[1], 3), float("nan"), dtype=points.dtype, device=points.device)
+        given = self.point_of[t] >= 0
+        out[torch.as_tensor(given, device=points.device)] = points[torch.as_tensor(self.point_of[t][given],
+                                                                                    device=points.device)]
+        return out
+
+    def extras(self) -> dict:
+        out = {"point_of": self.point_of, "ambiguous_markers": self.ambiguous, "unassigned_points": self.unassigned,
+               "relocated": self.relocated}
+        if self.start is not None:
+            out["start"] = self.start
+        return out

@@ -21,6 +21,7 @@ import warnings
 import torch
 from tqdm.auto import tqdm
 
+from .tracking_assign import FrameLabels
 from .tracking_measure import MarkerMeasurement
 from .tracking_state import (
     StateLayout,
@@ -75,15 +76,32 @@ class _Tracker:
         q[idx, idx] = variance * self.settings.latent_noise_scale
         return q
 
-    def track(self, markers, *, start=None, progress: bool = False) -> TrackResult:
+    def track(self, markers, *, start=None, progress: bool = False, unlabeled: bool = False) -> TrackResult:
         """Track ``markers (T, K, d)`` (NaN: missing) from its first frame.
 
         ``start``: ``(M, 3)`` 3-D markers of the first frame that place the start state (e.g.
-        triangulated); default ``markers[0]``, which needs 3-D observations."""
+        triangulated); default ``markers[0]``, which needs 3-D observations.
+        ``unlabeled``: ``markers`` are unlabeled 3-D points ``(T, N, 3)`` (NaN rows: padding),
+        each frame's labelled by gating + Hungarian assignment to its predicted markers before
+        the update; the first frame (unless ``start`` is given) by
+        :func:`~.tracking_locate.locate_markers` on the prior's poses. The labels land in
+        ``result.extras`` (:meth:`TrackResult.labelled`)."""
         dim = self.measurement.coordinate_dim
-        markers = check_markers(markers, self.measurement.n_observations, dtype=self.dtype, device=self.device,
-                                dim=dim)
+        if unlabeled and self.settings.gate_probability == 1.0:
+            raise ValueError("unlabeled tracking needs a gate to tell a marker's point from the others: set "
+                             "TrackerSettings(gate_probability=...) below 1 (e.g. the default 0.999)")
+        if unlabeled and dim != 3:
+            raise ValueError("unlabeled tracking takes 3-D points (T, N, 3); detections in images are labelled "
+                             "per camera with result.assign")
+        markers = torch.as_tensor(markers, dtype=self.dtype, device=self.device)
+        expected = markers.shape[1] if unlabeled and markers.ndim == 3 else self.measurement.n_observations
+        markers = check_markers(markers, expected, dtype=self.dtype, device=self.device, dim=dim)
         gate = self.settings.gate_for(dim)
+        labels = None
+        if unlabeled:
+            labels = FrameLabels(markers.shape[0], self.measurement.n_markers, self.settings.marker_noise)
+            if start is None:
+                start = labels.locate(self.measurement, self.model, markers[0])
         if start is None:
             if dim != 3:
                 raise ValueError("tracking detections in images needs start=: the first frame's 3-D markers (M, 3), "
@@ -94,7 +112,7 @@ class _Tracker:
             raise ValueError(f"start must be the first frame's 3-D markers (M, 3), got shape {tuple(start.shape)}")
         mean, cov = initial_state(self.measurement, self.model, start, self.settings)
         self._start(mean, cov)
-        frames, n_markers = markers.shape[0], markers.shape[1]
+        frames, n_markers = markers.shape[0], self.measurement.n_observations
         out = {k: [] for k in ("states", "covariances", "predicted", "predicted_cov", "markers")}
         coasted = torch.zeros(frames, dtype=torch.bool)
         rejected = torch.zeros(frames, n_markers, dtype=torch.bool)
@@ -102,15 +120,22 @@ class _Tracker:
             if t > 0:
                 self._predict()
             z_mean, z_cov = self._predict_markers()
-            seen = visible_markers(markers[t])
-            diff = torch.nan_to_num(markers[t] - z_mean)
+            if labels is None:
+                frame = markers[t]
+            else:
+                frame, sure = labels.assign(t, markers[t], z_mean, z_cov, gate)
+            seen = visible_markers(frame)
+            diff = torch.nan_to_num(frame - z_mean)
             distance = (torch.linalg.solve_triangular(_cholesky(z_cov, "predicted marker covariance"),
                                                       diff[..., None], upper=False).squeeze(-1) ** 2).sum(-1)
             outside = seen & (distance > gate)
             use = seen & ~outside
             rejected[t] = outside.cpu()
-            if bool(use.any()):
-                self._update(markers[t], use)
+            if bool(use.any()) and labels is not None and int((use & sure).sum()) >= 3 and bool((~sure).any()):
+                self._update_in_passes(labels, t, markers[t], frame, use & sure, gate)
+                rejected[t] = (seen & ~visible_markers(labels.labelled(t, markers[t]))).cpu()
+            elif bool(use.any()):
+                self._update(frame, use)
             else:
                 coasted[t] = True
                 log.info("frame %d: no usable marker (%d seen, %d outside the gate): coasting on the motion prior",
@@ -139,7 +164,29 @@ class _Tracker:
             angles=self.measurement.angles(states[:, self.layout.latent]), markers=stacked["markers"],
             predicted=stacked["predicted"], predicted_cov=stacked["predicted_cov"], next_markers=next_mean,
             next_cov=next_cov, coasted=coasted, rejected=rejected, gate=gate,
+            extras={} if labels is None else labels.extras(),
         )
+
+    def _update_in_passes(self, labels, t: int, points: torch.Tensor, frame: torch.Tensor, sure: torch.Tensor,
+                          gate: float, passes: int = 4) -> None:
+        """Unlabeled points: update on the clear labels, label the other markers again from the
+        refined state, update on the new clear ones, and so on; the last pass (or one that finds
+        nothing clear) updates on whatever the gates paired. Sequential updates on disjoint sets
+        of markers make the joint update."""
+        done = torch.zeros_like(sure)
+        for step in range(passes):
+            self._update(frame, sure)
+            done |= sure
+            if bool(done.all()):
+                return
+            refined_mean, refined_cov = self._predict_markers()
+            frame, clear = labels.assign(t, points, refined_mean, refined_cov, gate, among=~done)
+            paired = visible_markers(frame) & ~done
+            sure = clear & paired
+            if step == passes - 2 or not bool(sure.any()):
+                if bool(paired.any()):
+                    self._update(frame, paired)
+                return
 
     def _measure(self, states: torch.Tensor) -> torch.Tensor:
         return self.measurement(states[..., self.layout.pose], states[..., self.layout.latent])

@@ -205,6 +205,9 @@ class TrackResult:
         next_markers, next_cov: the same for the frame after the last, ``(K, d)``, ``(K, d, d)``.
         coasted: ``(T,)`` bool, frames with no usable marker (the prior alone carried the track).
         rejected: ``(T, K)`` bool, observations seen but outside the gate (not used).
+        extras: after ``unlabeled=True``: ``point_of (T, M)`` (each marker's point row, -1:
+            none), ``ambiguous_markers (T,)`` and ``unassigned_points (T,)`` counts, and
+            ``start`` (the first frame's :class:`~.tracking_locate.Located`, unless given).
     """
 
     method: str
@@ -238,6 +241,22 @@ class TrackResult:
         solved = torch.linalg.solve_triangular(factor.expand(diff.shape[0], -1, -1, -1), diff[..., None],
                                                upper=False)
         return (solved.squeeze(-1) ** 2).sum(-1) <= self.gate
+
+    def labelled(self, points) -> torch.Tensor:
+        """``(T, M, 3)``: the unlabeled ``points (T, N, 3)`` this result tracked, put in marker
+        order by the labels the tracker gave them (NaN: no point for that marker); needs a
+        result of ``track(..., unlabeled=True)``."""
+        if "point_of" not in self.extras:
+            raise ValueError("this result holds no labels: track the points with unlabeled=True")
+        points = torch.as_tensor(points, dtype=self.markers.dtype, device=self.markers.device)
+        point_of = torch.as_tensor(self.extras["point_of"], device=points.device)
+        if points.ndim != 3 or points.shape[0] != point_of.shape[0] or points.shape[-1] != 3:
+            raise ValueError(f"points must be the tracked (T={point_of.shape[0]}, N, 3) points, got "
+                             f"{tuple(points.shape)}")
+        frames = torch.arange(points.shape[0], device=points.device)[:, None]
+        out = points[frames, point_of.clamp_min(0)]
+        out[point_of < 0] = float("nan")
+        return out
 
     def assign(self, detections, frame: int | None = None):
         """Unlabeled ``detections (N, d)`` -> observations by gating + Hungarian assignment on the
