@@ -3,7 +3,9 @@
 Stages, each writing into the output folder ``DIR`` (see :mod:`.pipeline_cache` for caching):
 
 1. ``markers``: 3-D markers ``markers.csv`` (AEML layout) from a marker CSV (a frame range and
-   every n-th frame), a capture session (detection and triangulation) or ``synthetic``;
+   every n-th frame), a capture session (detection and triangulation, in centimetres; its
+   unnamed tracks, kept in ``tracks.csv``, named with a GPDM prior when ``prior`` is given:
+   :mod:`.pipeline_labels`) or ``synthetic``;
 2. ``joints``: joint angles ``joints.csv`` (radians / cm) of the bat skeleton fitted to the
    markers, ``joints_report.json`` (residuals) and the calibrated ``skeleton.json``;
 3. ``gpdm``: a GPDM ``model.pt`` on every observed, moving joint coordinate except the torso
@@ -60,7 +62,9 @@ class PipelineOptions:
     synthetic_frames: int = 240
     seed: int = 0
     skeleton: str = "bat"
-    mapping: dict[str, str] | None = None  # marker -> skeleton point (needed for session tracks)
+    mapping: dict[str, str] | None = None  # marker -> skeleton point (for named tracks)
+    prior: str | None = None  # GPDM checkpoint that names a session's unnamed tracks
+    session_scale: float = 100.0  # session (calibration) units -> skeleton units: metres -> cm
     calibration: str = "constants"
     smoothness: float = 0.0
     latent_dim: int = 3
@@ -134,6 +138,11 @@ def _markers_stage(run: _Run, source, kind: str) -> dict:
     else:
         options = {"frames": opts.frames, "every": opts.every}
         inputs = {"source": Path(source)}
+        if kind == "session":
+            options.update(session_scale=opts.session_scale, prior=opts.prior,
+                           skeleton=opts.skeleton if opts.prior else None)
+            if opts.prior:
+                inputs["prior"] = Path(opts.prior)
 
     def work():
         from capture.io import write_markers_csv
@@ -146,9 +155,17 @@ def _markers_stage(run: _Run, source, kind: str) -> dict:
             summary["truth"] = {"transition_frame": truth["transition_frame"]}
         elif kind == "session":
             result, report = detect_and_triangulate(source, progress=opts.progress)
-            trajectory = MarkerTrajectory(result.names, result.points, source=str(source))
+            names, points = result.names, result.points * opts.session_scale
             summary["frame_rate"] = report.get("frame_rate")
             summary["capture"] = {k: report[k] for k in ("detections", "route") if k in report}
+            if opts.prior:
+                from .kinematics_cli import _skeleton
+                from .pipeline_labels import label_tracks_with_prior
+
+                write_markers_csv(run.out / "tracks.csv", names, points)
+                names, points, summary["labels"] = label_tracks_with_prior(points, opts.prior, _skeleton(opts.skeleton),
+                                                                           progress=opts.progress)
+            trajectory = MarkerTrajectory(names, points, source=str(source))
         else:
             trajectory = read_marker_csv(source)
             summary["frame_rate"] = None
@@ -161,7 +178,7 @@ def _markers_stage(run: _Run, source, kind: str) -> dict:
         write_markers_csv(target, names, positions)
         summary.update(frames=int(positions.shape[0]), markers=list(names),
                        visible_fraction=float(np.isfinite(positions).all(-1).mean()))
-        return ["markers.csv"], summary
+        return ["markers.csv"] + (["tracks.csv"] if "labels" in summary else []), summary
 
     return run.stage("markers", options, inputs, work)
 
@@ -174,7 +191,8 @@ def _torso_check(tree, names, mapping) -> None:
     if len(torso) < 3:
         raise ValueError(f"the markers map to {len(torso)} torso point(s) ({', '.join(torso) or 'none'}); the "
                          f"body's pose and speed need at least 3 of {', '.join(TORSO_POINTS)} (AEML names str, "
-                         "lmb, shdR, shdL, or give a marker map)")
+                         "lmb, shdR, shdL; a capture session's unnamed tracks need a marker map, or a prior "
+                         "(--prior MODEL.pt) that names them)")
 
 
 def _joints_stage(run: _Run) -> dict:
@@ -362,7 +380,18 @@ def run_pipeline(source, out, options: PipelineOptions | None = None) -> dict:
         raise ValueError(f"every must be >= 1, got {options.every}")
     if options.latent_dim < 1:
         raise ValueError(f"latent_dim must be >= 1, got {options.latent_dim}")
+    if not (np.isfinite(options.session_scale) and options.session_scale > 0):
+        raise ValueError(f"session_scale must be a positive number, got {options.session_scale!r}")
     kind = source_kind(source)
+    if options.prior is not None:
+        if kind != "session":
+            raise ValueError(f"a prior names a capture session's unnamed tracks; {source} is "
+                             f"{'the synthetic flight' if kind == 'synthetic' else 'a marker CSV'}, whose markers "
+                             "have names already")
+        if options.mapping is not None:
+            raise ValueError("give a marker map or a prior for the session's tracks, not both")
+        if not Path(options.prior).is_file():
+            raise FileNotFoundError(f"no GPDM checkpoint at {options.prior} (the prior that names the tracks)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = _Run(out, options)

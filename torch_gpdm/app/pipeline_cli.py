@@ -24,6 +24,7 @@ def cmd_pipeline(args) -> int:
     options = PipelineOptions(
         frames=args.frames, every=args.every, frame_rate=args.frame_rate, synthetic_frames=args.synthetic_frames,
         seed=args.seed, skeleton=args.skeleton, mapping=mapping, calibration=args.calibration,
+        prior=str(args.prior) if args.prior else None, session_scale=args.session_scale,
         smoothness=args.smoothness, latent_dim=args.latent_dim, order=args.order, kernel=args.kernel,
         balance=args.balance, rounds=args.rounds, iterations=args.iterations, phase_smoothing=args.phase_smoothing,
         phase_min_length=args.phase_min_length, quick=args.quick or bool(os.environ.get("CI")),
@@ -57,6 +58,10 @@ def register(commands) -> None:
     parser.add_argument("--skeleton", default="bat", help="built-in skeleton or skeleton file (default bat)")
     parser.add_argument("--mapping", type=Path, help="JSON/TOML marker -> skeleton point map (session tracks "
                         "are named marker01...; default: AEML bat names)")
+    parser.add_argument("--prior", type=Path, help="GPDM checkpoint (e.g. an earlier run's model.pt) that names a "
+                        "capture session's unnamed tracks by tracking them (instead of --mapping)")
+    parser.add_argument("--session-scale", type=float, default=100.0, help="session (calibration) units to the "
+                        "skeleton's (default 100: metres to cm)")
     parser.add_argument("--calibration", choices=("none", "lengths", "constants"), default="constants",
                         help="skeleton calibration on the trial (default constants)")
     parser.add_argument("--smoothness", type=float, default=0.0, help="joint-angle smoothness weight")
