@@ -4,7 +4,8 @@ Fits the right wing (``kinematics.bat_wing``) to two Cynopterus recordings, trai
 wing's joint angles of one, saves it as a checkpoint, loads it as the prior for the other trial
 (every 8th frame, about 120 fps) with a stretch of frames blanked out, and tracks it with the
 unscented Kalman filter: one-step prediction error, the coasted frames, and the gate for the frame
-after the last. Needs ../shared/data/bat_brown_aeml_kinematics beside the checkout. With CI set
+after the last; then the same markers shuffled in every frame, named by the tracker itself
+(``unlabeled=True``). Needs ../shared/data/bat_brown_aeml_kinematics beside the checkout. With CI set
 it uses fewer frames and a shorter fit (the same code paths).
 """
 
@@ -64,6 +65,21 @@ def main() -> None:
     print(f"coasted frames: {result.coasted.nonzero().flatten().tolist()}")
     spread = result.next_cov.diagonal(dim1=-2, dim2=-1).sqrt().mean()
     print(f"next frame: {tuple(result.next_markers.shape)} predicted markers, mean std {spread:.2f} cm")
+
+    # the same frames with no labels: each frame's markers shuffled, the tracker names them
+    generator = torch.Generator().manual_seed(0)
+    order = torch.stack([torch.randperm(markers.shape[1], generator=generator) for _ in range(markers.shape[0])])
+    points = torch.stack([frame[rows] for frame, rows in zip(markers, order)])
+    first = int(torch.isfinite(points).all(-1).sum(-1).ge(3).nonzero()[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        unlabeled = track(points[first:], prior, test_fit.tree, test_fit.fit.point_names, unlabeled=True,
+                          settings=TrackerSettings(marker_noise=0.3, base_acceleration=0.3))
+    point_of = torch.as_tensor(unlabeled.extras["point_of"])
+    given = point_of >= 0
+    right = (point_of == torch.argsort(order[first:], dim=1)) & given
+    print(f"unlabeled: {int(given.sum())} of {int(torch.isfinite(markers[first:]).all(-1).sum())} visible markers "
+          f"labelled, {int(right.sum()) / max(int(given.sum()), 1):.1%} of them right")
 
 
 if __name__ == "__main__":
