@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from .tracking_measure import weighted_rigid
+
 __all__ = ["Assignment", "FrameLabels", "assign_detections"]
 
 #: cost of a pair outside the gate: never chosen over any gated pair set
@@ -87,8 +89,6 @@ def _aligned_assignment(mean: torch.Tensor, cov: torch.Tensor, points: torch.Ten
     assignment. Also returns ``close (K,)``: the pairs that the floor alone, ``s^2 I``, gates in
     (the ones the alignment explains by itself).
     """
-    from .tracking_locate import weighted_rigid
-
     if mean.shape[0] < 3 or points.shape[0] < 3:
         found = assign_detections(mean, cov, points, gate)
         return found, found.detection_of >= 0

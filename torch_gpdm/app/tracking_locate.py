@@ -21,9 +21,11 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
+from .tracking_measure import weighted_rigid
+
 log = logging.getLogger(__name__)
 
-__all__ = ["Located", "locate_markers", "start_rotations", "weighted_rigid"]
+__all__ = ["Located", "locate_markers", "start_rotations"]
 
 
 @dataclass
@@ -55,21 +57,6 @@ def start_rotations(dtype=torch.float64, device=None) -> torch.Tensor:
     """``(84, 3, 3)``: the icosahedral (60) and octahedral (24) rotation groups."""
     matrices = np.concatenate([Rotation.create_group("I").as_matrix(), Rotation.create_group("O").as_matrix()])
     return torch.as_tensor(matrices, dtype=dtype, device=device)
-
-
-def weighted_rigid(source: torch.Tensor, target: torch.Tensor, weight: torch.Tensor):
-    """Weighted least-squares rotations ``(B, 3, 3)`` and translations ``(B, 3)`` taking
-    ``source (B, M, 3)`` onto ``target (B, M, 3)`` (no reflections)."""
-    w = weight / weight.sum(-1, keepdim=True).clamp_min(1e-300)
-    src_mean = (w[..., None] * source).sum(1, keepdim=True)
-    dst_mean = (w[..., None] * target).sum(1, keepdim=True)
-    cross = ((source - src_mean) * w[..., None]).transpose(1, 2) @ (target - dst_mean)
-    u, _, vh = torch.linalg.svd(cross)
-    fix = torch.ones(source.shape[0], 3, dtype=source.dtype, device=source.device)
-    fix[:, 2] = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
-    rotation = vh.transpose(1, 2) @ torch.diag_embed(fix) @ u.transpose(1, 2)
-    translation = dst_mean[:, 0] - (rotation @ src_mean.transpose(1, 2)).squeeze(-1)
-    return rotation, translation
 
 
 def _one_to_one(moved: np.ndarray, points: np.ndarray, truncation: float):

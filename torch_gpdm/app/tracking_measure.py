@@ -20,7 +20,7 @@ import torch
 from ..model import GPDM
 from ..predict import ObservationMap
 
-__all__ = ["MarkerMeasurement", "fit_rigid", "rotation_matrix"]
+__all__ = ["MarkerMeasurement", "fit_rigid", "rotation_matrix", "weighted_rigid"]
 
 
 def _listing(names: Sequence[str], limit: int = 8) -> str:
@@ -37,6 +37,21 @@ def rotation_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     return torch.linalg.matrix_exp(skew)
 
 
+def weighted_rigid(source: torch.Tensor, target: torch.Tensor, weight: torch.Tensor):
+    """Weighted least-squares rotations ``(B, 3, 3)`` and translations ``(B, 3)`` taking
+    ``source (B, M, 3)`` onto ``target (B, M, 3)`` (no reflections)."""
+    w = weight / weight.sum(-1, keepdim=True).clamp_min(1e-300)
+    src_mean = (w[..., None] * source).sum(1, keepdim=True)
+    dst_mean = (w[..., None] * target).sum(1, keepdim=True)
+    cross = ((source - src_mean) * w[..., None]).transpose(1, 2) @ (target - dst_mean)
+    u, _, vh = torch.linalg.svd(cross)
+    fix = torch.ones(source.shape[0], 3, dtype=source.dtype, device=source.device)
+    fix[:, 2] = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
+    rotation = vh.transpose(1, 2) @ torch.diag_embed(fix) @ u.transpose(1, 2)
+    translation = dst_mean[:, 0] - (rotation @ src_mean.transpose(1, 2)).squeeze(-1)
+    return rotation, translation
+
+
 def fit_rigid(source: torch.Tensor, target: torch.Tensor, visible: torch.Tensor):
     """Least-squares rotation and translation taking ``source (K, M, 3)`` onto ``target (M, 3)``
     (Kabsch, over the ``visible (M,)`` markers only, batched over K candidate shapes).
@@ -44,15 +59,7 @@ def fit_rigid(source: torch.Tensor, target: torch.Tensor, visible: torch.Tensor)
     Returns ``rotation (K, 3, 3)``, ``translation (K, 3)`` and the rms residual ``(K,)``.
     """
     src, dst = source[:, visible], target[visible]
-    src_mean, dst_mean = src.mean(1, keepdim=True), dst.mean(0, keepdim=True)
-    cross = (src - src_mean).transpose(1, 2) @ (dst - dst_mean)  # (K, 3, 3)
-    u, _, vh = torch.linalg.svd(cross)
-    # a reflection is not a pose: flip the weakest axis where det < 0
-    sign = torch.sign(torch.linalg.det(vh.transpose(1, 2) @ u.transpose(1, 2)))
-    fix = torch.ones(source.shape[0], 3, dtype=source.dtype, device=source.device)
-    fix[:, 2] = sign
-    rotation = vh.transpose(1, 2) @ torch.diag_embed(fix) @ u.transpose(1, 2)
-    translation = dst_mean[0] - (rotation @ src_mean.transpose(1, 2)).squeeze(-1)
+    rotation, translation = weighted_rigid(src, dst.expand_as(src), torch.ones_like(src[..., 0]))
     moved = src @ rotation.transpose(1, 2) + translation[:, None, :]
     rms = ((moved - dst) ** 2).sum(-1).mean(-1).sqrt()
     return rotation, translation, rms
