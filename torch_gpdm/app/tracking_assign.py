@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from .tracking_locate import locate_markers
 from .tracking_measure import weighted_rigid
 
 __all__ = ["Assignment", "FrameLabels", "assign_detections"]
@@ -99,9 +100,9 @@ def _aligned_assignment(mean: torch.Tensor, cov: torch.Tensor, points: torch.Ten
     for scale in np.geomspace(3 * spread, finest, iterations):
         # one-to-one pairs (a truncated cost lets clutter and missing markers go unpaired):
         # nearest points would let neighbours crowd onto one point and lock in a wrong shift
-        d2 = (torch.cdist(moved, points) ** 2).cpu().numpy()
-        rows, cols = linear_sum_assignment(np.minimum(d2, (3 * scale) ** 2))
-        nearest = torch.cdist(moved, points).argmin(-1).cpu().numpy()
+        gaps = torch.cdist(moved, points)
+        rows, cols = linear_sum_assignment(np.minimum((gaps**2).cpu().numpy(), (3 * scale) ** 2))
+        nearest = gaps.argmin(-1).cpu().numpy()
         nearest[rows] = cols
         nearest = torch.as_tensor(nearest, device=mean.device)
         distance = (moved - points[nearest]).norm(dim=-1)
@@ -144,8 +145,6 @@ class FrameLabels:
     def locate(self, measurement, model, points: torch.Tensor) -> torch.Tensor:
         """The first frame's markers ``(M, 3)`` from its points ``(N, 3)``, placed on the prior's
         training poses (:func:`~.tracking_locate.locate_markers`)."""
-        from .tracking_locate import locate_markers
-
         finite = torch.isfinite(points).all(-1)
         latents = model.X.detach()
         picks = torch.linspace(0, latents.shape[0] - 1, min(48, latents.shape[0]), device=latents.device).round().long()
@@ -186,8 +185,6 @@ class FrameLabels:
                 if self.shapes is not None and have.sum() >= 3 and close.sum() < have.sum() / 2:
                     # the prediction explains too few pairs (the second frame, whose velocity
                     # is unknown, or a track gone astray): label the frame afresh
-                    from .tracking_locate import locate_markers
-
                     located = locate_markers(self.shapes, offered)
                     found = Assignment(located.point_of, np.where(located.point_of >= 0, 0.0, np.nan),
                                        [], [], [])

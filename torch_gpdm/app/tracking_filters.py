@@ -132,8 +132,8 @@ class _Tracker:
             use = seen & ~outside
             rejected[t] = outside.cpu()
             if bool(use.any()) and labels is not None and int((use & sure).sum()) >= 3 and bool((~sure).any()):
-                self._update_in_passes(labels, t, markers[t], frame, use & sure, gate)
-                rejected[t] = (seen & ~visible_markers(labels.labelled(t, markers[t]))).cpu()
+                frame = self._update_in_passes(labels, t, markers[t], frame, use & sure, gate)
+                rejected[t] = (seen & ~visible_markers(frame)).cpu()
             elif bool(use.any()):
                 self._update(frame, use)
             else:
@@ -168,17 +168,17 @@ class _Tracker:
         )
 
     def _update_in_passes(self, labels, t: int, points: torch.Tensor, frame: torch.Tensor, sure: torch.Tensor,
-                          gate: float, passes: int = 4) -> None:
+                          gate: float, passes: int = 4) -> torch.Tensor:
         """Unlabeled points: update on the clear labels, label the other markers again from the
         refined state, update on the new clear ones, and so on; the last pass (or one that finds
         nothing clear) updates on whatever the gates paired. Sequential updates on disjoint sets
-        of markers make the joint update."""
+        of markers make the joint update. Returns the frame's final labelled points ``(M, 3)``."""
         done = torch.zeros_like(sure)
         for step in range(passes):
             self._update(frame, sure)
             done |= sure
             if bool(done.all()):
-                return
+                return frame
             refined_mean, refined_cov = self._predict_markers()
             frame, clear = labels.assign(t, points, refined_mean, refined_cov, gate, among=~done)
             paired = visible_markers(frame) & ~done
@@ -186,7 +186,8 @@ class _Tracker:
             if step == passes - 2 or not bool(sure.any()):
                 if bool(paired.any()):
                     self._update(frame, paired)
-                return
+                return frame
+        return frame
 
     def _measure(self, states: torch.Tensor) -> torch.Tensor:
         return self.measurement(states[..., self.layout.pose], states[..., self.layout.latent])
