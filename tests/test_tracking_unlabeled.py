@@ -104,10 +104,10 @@ def test_first_frame_labels_any_orientation(flight, seed, between):  # noqa: F81
 
 
 def test_start_rotations_cover_every_orientation():
-    """No orientation is more than ~45 degrees from a start (checked on 2000 uniform ones)."""
+    """No orientation is more than ~45 degrees from a start (checked on 400 uniform ones)."""
     starts = Rotation.from_matrix(start_rotations().numpy())
-    probes = Rotation.random(2000, random_state=0)
-    worst = max(min((probe * s.inv()).magnitude() for s in starts) for probe in probes[:400])
+    probes = Rotation.random(400, random_state=0)
+    worst = max(min((probe * s.inv()).magnitude() for s in starts) for probe in probes)
     assert len(starts) == 84 and math.degrees(worst) < 50
 
 
