@@ -15,6 +15,11 @@ it (the constant-acceleration model needs them), so every method is scored on th
 Caveat: each held-out trial's skeleton lengths and DH constants are calibrated on that whole
 trial (as ``fit_trial`` does), for the tracker and the PCA baseline alike.
 
+Manifold floor: each held-out frame's best fit by the tracker's own measurement model (base pose
+and latent state, least squares on the frame's markers): no prediction through the prior can be
+closer, so ``manifold_floor_over_constant_acceleration > 0.5`` means the target is out of reach
+of any filter with this model (``reachable`` in the target line).
+
 Correspondence: each frame's visible markers, unlabeled, are labelled by the Hungarian
 assignment to each method's predictions (same frames for all); the fraction labelled right.
 Unlabeled tracking: the held-out trial's markers, shuffled in every frame, tracked with no
@@ -42,6 +47,7 @@ from scipy.optimize import linear_sum_assignment
 from kinematics import bat_wing, fit_trial, read_marker_csv
 from torch_gpdm import GPDM
 from torch_gpdm.app.tracking import TrackerSettings, track
+from torch_gpdm.app.tracking_measure import MarkerMeasurement, fit_rigid
 
 DATA = SHARED_DATA / "bat_brown_aeml_kinematics"
 NAME = "tracking_prior"
@@ -177,6 +183,47 @@ def unlabeled_tracking(model, fitted, markers, settings, generator) -> dict:
             "relocated_frames": int(result.extras["relocated"].sum()), "seconds": round(time.perf_counter() - began, 2)}
 
 
+def manifold_floor(model, fitted, markers: torch.Tensor, rounds: int = 4) -> torch.Tensor:
+    """Each frame's best fit by the tracker's measurement model: the base pose (6) and latent
+    state (q) that minimise the squared distance to the frame's visible markers, started from the
+    training latent that a rigid fit (Kabsch) places best. No prediction of the tracker (a state
+    pushed through the same model) can come closer to a frame's markers in least squares, so
+    the median of these errors bounds what the GPDM prior can reach. Returns ``(T, M)``
+    Euclidean errors (NaN: not visible, or a frame with fewer than 3 markers)."""
+    measurement = MarkerMeasurement(model, fitted.tree, fitted.fit.point_names)
+    latents = model.X.detach()
+    shapes = measurement.local(latents)  # (K, M, 3)
+    seen = torch.isfinite(markers).all(-1)
+    frames = (seen.sum(-1) >= 3).nonzero().flatten()
+    rotations, poses, starts = [], [], []
+    for t in frames.tolist():
+        rotation, translation, rms = fit_rigid(shapes, markers[t], seen[t])
+        best = int(torch.argmin(rms))
+        rotations.append(rotation[best])
+        poses.append(torch.cat([translation[best], translation.new_zeros(3)]))
+        starts.append(latents[best])
+    measurement.reference_rotation = torch.stack(rotations)  # (B, 3, 3), one per frame
+    pose = torch.stack(poses).requires_grad_(True)
+    latent = torch.stack(starts).requires_grad_(True)
+    target, weight = torch.nan_to_num(markers[frames]), seen[frames].to(markers.dtype)
+    optimizer = torch.optim.LBFGS([pose, latent], max_iter=100, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimizer.zero_grad()
+        # the frames are independent, so the summed loss is minimised frame by frame
+        loss = (((measurement(pose, latent, differentiable=True) - target) ** 2).sum(-1) * weight).sum()
+        loss.backward()
+        return loss
+
+    for _ in range(rounds):
+        optimizer.step(closure)
+    out = torch.full(seen.shape, float("nan"), dtype=markers.dtype)
+    with torch.no_grad():
+        distance = (measurement(pose, latent, differentiable=True) - target).norm(dim=-1)
+    out[frames] = torch.where(seen[frames], distance, torch.nan)
+    return out
+
+
 def gap_filling(model, fitted, markers, settings, fraction, generator):
     """Hide ``fraction`` of the visible markers (never the first frame's), track, and compare the
     tracker's (``iekf``) filtered markers at the hidden entries with linear and cubic-spline interpolation of
@@ -271,6 +318,12 @@ def main() -> None:
         predictions = {"gpdm_prior_ukf": results["ukf"].predicted, "gpdm_prior_iekf": results["iekf"].predicted,
                        **marker_baselines(markers),
                        "pca_linear": pca_prediction(pca, fitted, angles, joints, reference)}
+        floor = manifold_floor(model, fitted, markers)
+        floor_values = floor[scored].numpy()
+        if not in_sample:
+            pooled.setdefault("manifold_floor", []).append(floor_values)
+        emit(NAME, stage="manifold_floor", trial=number, in_sample=in_sample, frames=int(markers.shape[0]),
+             **summary(floor_values))
         for method, predicted in predictions.items():
             values = errors(predicted, markers, scored)
             if not in_sample:
@@ -305,7 +358,9 @@ def main() -> None:
              **summary(np.concatenate(parts)))
     ratios = {kind: round(medians[f"gpdm_prior_{kind}"] / medians["constant_acceleration"], 3)
               for kind in ("ukf", "iekf")}
+    floor_ratio = round(medians["manifold_floor"] / medians["constant_acceleration"], 3)
     emit(NAME, stage="target", gpdm_over_constant_acceleration=ratios, target=0.5,
+         manifold_floor_over_constant_acceleration=floor_ratio, reachable=bool(floor_ratio <= 0.5),
          met=bool(min(ratios.values()) <= 0.5), seconds=round(time.perf_counter() - started, 1), contended=True)
 
 
