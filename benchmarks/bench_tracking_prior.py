@@ -16,9 +16,10 @@ Caveat: each held-out trial's skeleton lengths and DH constants are calibrated o
 trial (as ``fit_trial`` does), for the tracker and the PCA baseline alike.
 
 Manifold floor: each held-out frame's best fit by the tracker's own measurement model (base pose
-and latent state, least squares on the frame's markers): no prediction through the prior can be
-closer, so ``manifold_floor_over_constant_acceleration > 0.5`` means the target is out of reach
-of any filter with this model (``reachable`` in the target line).
+and latent state, least squares on the frame's markers, from the best-placed training latent): a
+prediction through the prior is a state of the same model and fits no closer (up to the search's
+local optima), so ``manifold_floor_over_constant_acceleration > 0.5`` puts the target out of
+reach of any filter with this prior (``reachable`` in the target line).
 
 Correspondence: each frame's visible markers, unlabeled, are labelled by the Hungarian
 assignment to each method's predictions (same frames for all); the fraction labelled right.
@@ -186,9 +187,9 @@ def unlabeled_tracking(model, fitted, markers, settings, generator) -> dict:
 def manifold_floor(model, fitted, markers: torch.Tensor, rounds: int = 4) -> torch.Tensor:
     """Each frame's best fit by the tracker's measurement model: the base pose (6) and latent
     state (q) that minimise the squared distance to the frame's visible markers, started from the
-    training latent that a rigid fit (Kabsch) places best. No prediction of the tracker (a state
-    pushed through the same model) can come closer to a frame's markers in least squares, so
-    the median of these errors bounds what the GPDM prior can reach. Returns ``(T, M)``
+    training latent that a rigid fit (Kabsch) places best. A prediction of the tracker (a state
+    pushed through the same model) comes no closer to a frame's markers in least squares (up to
+    the local optima of this search), so these errors bound what the GPDM prior can reach. Returns ``(T, M)``
     Euclidean errors (NaN: not visible, or a frame with fewer than 3 markers)."""
     measurement = MarkerMeasurement(model, fitted.tree, fitted.fit.point_names)
     latents = model.X.detach()
