@@ -4,6 +4,7 @@ synthetic flight's markers (``test_tracking.flight``: truth independent of the t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -11,8 +12,9 @@ import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
-from test_tracking import BOUND, flight  # noqa: F401 (the shared synthetic-flight fixture)
+from test_tracking import BOUND, SIGMA, flight  # noqa: F401 (the shared synthetic-flight fixture)
 
+from kinematics.transforms import rpy_to_matrix
 from torch_gpdm.app.tracking import TrackerSettings, track
 from torch_gpdm.app.tracking_locate import locate_markers, start_rotations
 from torch_gpdm.app.tracking_measure import MarkerMeasurement
@@ -64,6 +66,56 @@ def test_shuffled_points_with_clutter_are_labelled_and_tracked(flight, method): 
     ordered = result.labelled(points)
     have = torch.isfinite(ordered).all(-1)
     torch.testing.assert_close(ordered[have], flight["observed"][have])
+
+
+def _other_flight(tree, period: float = 10.0, scale: float = 1.3, steps: int = 40) -> torch.Tensor:
+    """Observed markers ``(steps, M, 3)`` of a flight the prior has not seen: the joints of
+    ``test_tracking.flight``'s training motion (same seed, same amplitudes and phases) beating
+    faster (``period`` frames, the prior's 12) and wider (``scale``), half a radian later,
+    placed by the same rigid motion, with the same noise."""
+    revolute = [n for n, r in zip(tree.joint_names, tree.is_revolute.tolist()) if r]
+    columns = [tree.joint_index(n) for n in revolute]
+    g = torch.Generator().manual_seed(1)
+    amp = scale * (0.2 + 0.3 * torch.rand(len(revolute), generator=g, dtype=torch.float64))
+    phase = 2 * math.pi * torch.rand(len(revolute), generator=g, dtype=torch.float64) + 0.7
+    t = torch.arange(steps, dtype=torch.float64)[:, None]
+    q = tree.zero().expand(steps, -1).clone()
+    q[:, columns] = (tree.zero()[columns] + amp * torch.sin(2 * math.pi * t / period + phase)
+                     + 0.3 * amp * torch.sin(4 * math.pi * t / period + 2 * phase))
+    rotation = rpy_to_matrix(torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64))
+    translation = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64) + 0.3 * t * torch.tensor(
+        [1.0, 0.5, -0.2], dtype=torch.float64)
+    truth = tree.point_positions(q) @ rotation.T + translation[:, None]
+    return truth + SIGMA * torch.randn(truth.shape, generator=g, dtype=torch.float64)
+
+
+def _track_shuffled(flight, observed, seed: int, **settings):  # noqa: F811
+    points, marker_of, gone = _shuffle(observed, seed=seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        result = track(points, flight["model"], flight["tree"], flight["points"], method="iekf", unlabeled=True,
+                       settings=dataclasses.replace(flight["settings"], **settings))
+    return result, _label_scores(result.extras["point_of"], marker_of, gone)
+
+
+def test_velocity_labels_keep_a_flight_the_prior_models(flight):  # noqa: F811
+    """With velocity labels on the prior's own kind of flight, the prior's labels still win
+    where they explain the points better: every label right, as without them."""
+    result, (right, labelled) = _track_shuffled(flight, flight["observed"], seed=5, velocity_labels=True)
+    assert right == 1.0 and labelled >= 0.98
+    assert result.extras["by_velocity"].any()
+    assert float(((result.markers - flight["truth"]) ** 2).mean().sqrt()) <= BOUND
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_velocity_labels_on_a_flight_the_prior_has_not_seen(flight, seed):  # noqa: F811
+    """A flight beating faster and wider than the prior's (``_other_flight``): the prior's
+    predictions miss by more than the markers' own motion, so its labels go wrong (about 80 %
+    right); each marker's velocity, checked by the prior's shapes, labels it: at least 95 %
+    right, most markers labelled."""
+    observed = _other_flight(flight["tree"])
+    _, (right, labelled) = _track_shuffled(flight, observed, seed=seed, velocity_labels=True)
+    assert right >= 0.95 and labelled >= 0.5
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -48,8 +48,9 @@ def label_tracks_with_prior(points: np.ndarray, prior_path, tree, *, marker_nois
     first = int(torch.nonzero(seen >= 3).flatten()[0]) if bool((seen >= 3).any()) else None
     if first is None:
         raise ValueError("no frame of the session shows 3 or more points: nothing to label")
+    # the prior comes from other flights: each marker's own velocity labels it better
     settings = TrackerSettings(marker_noise=marker_noise, base_acceleration=marker_noise,
-                               rotation_acceleration=0.02)
+                               rotation_acceleration=0.02, velocity_labels=True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
         result = track(points[first:], model, tree, skeleton_points, method="iekf", settings=settings,

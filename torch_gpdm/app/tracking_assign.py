@@ -5,7 +5,10 @@ detections (squared Mahalanobis distance at most the gate); the one-to-one assig
 the summed distance over gated pairs is the Hungarian solution (``scipy.optimize``). What stays
 ambiguous is reported: markers whose gate holds more than one detection, and detections inside
 more than one gate. :class:`FrameLabels` keeps those labels frame by frame while a tracker runs
-on unlabeled points (``track(..., unlabeled=True)``).
+on unlabeled points (``track(..., unlabeled=True)``). With ``velocity_labels``, a marker
+labelled in the two frames before is also predicted by its own constant velocity (on flights the
+prior has not seen, the closer prediction); the prior's shapes at the predicted pose undo a swap
+that velocity alone would keep, and decide between those labels and the tracker's own.
 """
 
 from __future__ import annotations
@@ -16,13 +19,15 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from .tracking_locate import locate_markers
+from .tracking_locate import labels_cost, locate_markers, relabel_near
 from .tracking_measure import weighted_rigid
 
 __all__ = ["Assignment", "FrameLabels", "assign_detections"]
 
 #: cost of a pair outside the gate: never chosen over any gated pair set
 _OUTSIDE = 1e12
+#: median of the chi-square distribution with 3 degrees of freedom: |r|^2 / this = per-axis variance
+_CHI2_3_MEDIAN = 2.366
 
 
 @dataclass
@@ -130,17 +135,24 @@ class FrameLabels:
 
     ``point_of (T, M)``: the row of frame ``t``'s points labelled as marker ``m`` (``-1``:
     none); per frame, how many markers' gates held more than one point (in the last pass) and
-    how many points went to no marker.
+    how many points went to no marker; ``by_velocity (T, M)``: the markers predicted by their
+    own velocity; ``relocated``, ``relabelled (T,)``: frames labelled afresh from the prior's
+    poses (the track was lost), or whose velocity labels the prior's shapes replaced.
     """
 
-    def __init__(self, n_frames: int, n_markers: int, noise: float = 0.0):
+    def __init__(self, n_frames: int, n_markers: int, noise: float = 0.0, velocity: bool = False):
         self.noise = noise
+        self.velocity = velocity
         self.point_of = np.full((n_frames, n_markers), -1)
         self.ambiguous = np.zeros(n_frames, dtype=int)
         self.unassigned = np.zeros(n_frames, dtype=int)
         self.start = None
         self.shapes = None  # the prior's marker shapes (K, M, 3), once the first frame was located
         self.relocated = np.zeros(n_frames, dtype=bool)
+        self.relabelled = np.zeros(n_frames, dtype=bool)
+        self.recent: dict[int, torch.Tensor] = {}  # the last frames' labelled points (M, 3)
+        self.velocity_var: float | None = None  # per-coordinate variance of the velocity prediction
+        self.by_velocity = np.zeros((n_frames, n_markers), dtype=bool)
 
     def locate(self, measurement, model, points: torch.Tensor) -> torch.Tensor:
         """The first frame's markers ``(M, 3)`` from its points ``(N, 3)``, placed on the prior's
@@ -176,7 +188,14 @@ class FrameLabels:
             offered = points[torch.as_tensor(rows, device=mean.device)]
             # a first pass aligns the predictions (their shared pose error); a later one starts
             # from a state the clear labels refined, and a few markers would align onto clutter
-            if taken:
+            by_velocity = 0
+            prior_mean, prior_cov = mean, cov
+            if not taken and self.velocity:
+                mean, cov = self._with_velocity(t, mean, cov)
+                by_velocity = int(self.by_velocity[t].sum())
+            if by_velocity >= 3:
+                found, close = self._label_by_velocity(t, mean, cov, prior_mean, prior_cov, index, offered, gate)
+            elif taken:
                 found = assign_detections(mean[index], cov[index], offered, gate)
                 close = found.detection_of >= 0
             else:
@@ -200,7 +219,88 @@ class FrameLabels:
             self.unassigned[t] = len(found.unassigned)
         else:
             self.unassigned[t] = rows.size
-        return self.labelled(t, points), sure.to(mean.device)
+        self.recent[t] = self.labelled(t, points)
+        self.recent.pop(t - 4, None)
+        return self.recent[t], sure.to(mean.device)
+
+    def _with_velocity(self, t: int, mean: torch.Tensor, cov: torch.Tensor):
+        """The predictions ``mean (M, 3)``, ``cov (M, 3, 3)`` with each marker labelled in the
+        two frames before predicted by its own constant velocity, ``2 y_{t-1} - y_{t-2}``.
+
+        A marker's own recent points carry what the prior's pose misses (a wingbeat on another
+        flight than the prior's); the velocity prediction's spread is the robust spread of its
+        residuals on the frame before (floored at the measurement noise)."""
+        one, two, three = (self.recent.get(t - lag) for lag in (1, 2, 3))
+        if one is None or two is None:
+            return mean, cov
+        if three is not None:
+            residual = one - (2 * two - three)
+            finite = torch.isfinite(residual).all(-1)
+            if int(finite.sum()) >= 3:
+                # median of |r|^2 over markers / median of chi2(3): the per-coordinate variance
+                var = float((residual[finite] ** 2).sum(-1).median()) / _CHI2_3_MEDIAN
+                var = max(var, self.noise**2)
+                self.velocity_var = var if self.velocity_var is None else 0.7 * self.velocity_var + 0.3 * var
+        if self.velocity_var is None:
+            return mean, cov
+        have = torch.isfinite(one).all(-1) & torch.isfinite(two).all(-1)
+        if not bool(have.any()):
+            return mean, cov
+        self.by_velocity[t] = have.cpu().numpy()
+        mean, cov = mean.clone(), cov.clone()
+        eye = torch.eye(3, dtype=mean.dtype, device=mean.device)
+        mean[have] = 2 * one[have] - two[have]
+        cov[have] = self.velocity_var * eye
+        return mean, cov
+
+    def _label_by_velocity(self, t: int, mean: torch.Tensor, cov: torch.Tensor, prior_mean: torch.Tensor,
+                           prior_cov: torch.Tensor, index: torch.Tensor, points: torch.Tensor, gate: float):
+        """Label ``points (N, 3)`` for the markers ``index`` by the predictions ``mean``, ``cov``
+        (velocity where :meth:`_with_velocity` had one; no alignment, as those share no pose
+        error), checked against the prior's shapes (:meth:`_check_with_shapes`); and by the
+        tracker's own prediction ``prior_mean``, ``prior_cov`` (aligned, as without velocity).
+        The labelling the prior's best shape explains better wins: velocity labels can go
+        wrong where the prior's are right (a flight the prior models well, a frame after a
+        gap). Returns the assignment and its clear pairs."""
+        found = assign_detections(mean[index], cov[index], points, gate)
+        close = found.detection_of >= 0
+        if self.shapes is None or close.sum() < 3:
+            return found, close
+        found, self.relabelled[t] = self._check_with_shapes(found, mean[index], points)
+        other, other_close = _aligned_assignment(prior_mean[index], prior_cov[index], points, gate, self.noise)
+        truncation = self.start.truncation
+        if float(labels_cost(self.shapes, points, other.detection_of, truncation).min()) < \
+                float(labels_cost(self.shapes, points, found.detection_of, truncation).min()):
+            self.relabelled[t] = False
+            return other, other_close
+        return found, found.detection_of >= 0
+
+    def _check_with_shapes(self, found: Assignment, mean: torch.Tensor, points: torch.Tensor) -> tuple[Assignment, bool]:
+        """Check labels ``found`` of ``points (N, 3)`` against the prior's shapes placed at the
+        pose of the prediction ``mean (M, 3)`` (:func:`~.tracking_locate.relabel_near`).
+
+        A marker's own velocity keeps a swap once made; the prior's shapes do not. If the best
+        shape explains its own labels clearly better than any shape explains ``found`` (a
+        truncated cost, :func:`~.tracking_locate.labels_cost`, at least a quarter lower and by
+        more than one marker's truncation: on flights the prior has not seen, its shapes fit
+        a correct labelling only so well), its labels replace them. Otherwise they only fill
+        in the markers ``found`` left out (one back from a gap has no velocity) with points no
+        marker took. Returns the labels and whether they were replaced."""
+        truncation = self.start.truncation
+        have = torch.as_tensor(found.detection_of >= 0, device=mean.device)
+        index = torch.as_tensor(np.maximum(found.detection_of, 0), device=mean.device)
+        rotation, translation = weighted_rigid(mean[None], points[index][None], have[None].to(mean.dtype))
+        point_of, cost = relabel_near(self.shapes, mean @ rotation[0].T + translation[0], points, truncation)
+        current = float(labels_cost(self.shapes, points, found.detection_of, truncation).min())
+        if cost < 0.75 * current - truncation**2:
+            return Assignment(point_of, np.where(point_of >= 0, 0.0, np.nan), [], [], []), True
+        detection_of = found.detection_of.copy()
+        free = (detection_of < 0) & (point_of >= 0) & ~np.isin(point_of, detection_of)
+        detection_of[free] = point_of[free]
+        used = set(detection_of[detection_of >= 0].tolist())
+        return Assignment(detection_of, np.where(free, 0.0, found.distance),
+                          [n for n in found.unassigned if n not in used], found.ambiguous_markers,
+                          found.ambiguous_detections), False
 
     def labelled(self, t: int, points: torch.Tensor) -> torch.Tensor:
         """Frame ``t``'s points in marker order ``(M, 3)`` by the labels given so far."""
@@ -212,7 +312,8 @@ class FrameLabels:
 
     def extras(self) -> dict:
         out = {"point_of": self.point_of, "ambiguous_markers": self.ambiguous, "unassigned_points": self.unassigned,
-               "relocated": self.relocated}
+               "relocated": self.relocated, "by_velocity": self.by_velocity,
+               "relabelled": self.relabelled}
         if self.start is not None:
             out["start"] = self.start
         return out

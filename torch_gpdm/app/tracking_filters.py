@@ -99,7 +99,8 @@ class _Tracker:
         gate = self.settings.gate_for(dim)
         labels = None
         if unlabeled:
-            labels = FrameLabels(markers.shape[0], self.measurement.n_markers, self.settings.marker_noise)
+            labels = FrameLabels(markers.shape[0], self.measurement.n_markers, self.settings.marker_noise,
+                                 velocity=self.settings.velocity_labels)
             if start is None:
                 start = labels.locate(self.measurement, self.model, markers[0])
         if start is None:
@@ -128,7 +129,11 @@ class _Tracker:
             diff = torch.nan_to_num(frame - z_mean)
             distance = (torch.linalg.solve_triangular(_cholesky(z_cov, "predicted marker covariance"),
                                                       diff[..., None], upper=False).squeeze(-1) ** 2).sum(-1)
+            # markers with a velocity prediction were gated by it (the closer one, where it
+            # was used); gating them again by the filter's would starve it where its prior is off
             outside = seen & (distance > gate)
+            if labels is not None:
+                outside &= ~torch.as_tensor(labels.by_velocity[t], device=outside.device)
             use = seen & ~outside
             rejected[t] = outside.cpu()
             if bool(use.any()) and labels is not None and int((use & sure).sum()) >= 3 and bool((~sure).any()):

@@ -25,7 +25,7 @@ from .tracking_measure import weighted_rigid
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Located", "locate_markers", "start_rotations"]
+__all__ = ["Located", "labels_cost", "locate_markers", "relabel_near", "start_rotations"]
 
 
 @dataclass
@@ -144,3 +144,59 @@ def locate_markers(shapes: torch.Tensor, points: torch.Tensor, *, truncation: fl
     log.info("first frame: %d of %d markers labelled from %d points (rms %.3g, cost %.3g, runner-up %.3g)",
              located.n_labelled, shapes.shape[1], points.shape[0], rms, cost, located.runner_up)
     return located
+
+
+def labels_cost(shapes: torch.Tensor, points: torch.Tensor, point_of: np.ndarray, truncation: float) -> torch.Tensor:
+    """The truncated cost ``sum min(d^2, truncation^2)`` of labels ``point_of (M,)`` (-1: none,
+    costing ``truncation^2``) for each of ``shapes (K, M, 3)`` rigidly fitted onto its labelled
+    points of ``points (N, 3)``: how well each shape explains a labelling, whatever made it.
+    Returns ``(K,)``."""
+    labelled = torch.as_tensor(point_of >= 0, device=shapes.device)
+    if int(labelled.sum()) < 3:
+        return torch.full(shapes.shape[:1], truncation**2 * shapes.shape[1], dtype=shapes.dtype,
+                          device=shapes.device)
+    target = points[torch.as_tensor(np.maximum(point_of, 0), device=shapes.device)].expand_as(shapes)
+    weight = labelled.to(shapes.dtype).expand(shapes.shape[:2])
+    rotation, translation = weighted_rigid(shapes, target, weight)
+    d2 = ((shapes @ rotation.transpose(1, 2) + translation[:, None] - target) ** 2).sum(-1)
+    return torch.where(labelled, d2.clamp_max(truncation**2), torch.full_like(d2, truncation**2)).sum(-1)
+
+
+def relabel_near(shapes: torch.Tensor, anchor: torch.Tensor, points: torch.Tensor, truncation: float,
+                 iterations: int = 8) -> tuple[np.ndarray, float]:
+    """Label ``points (N, 3)`` with the candidate shapes ``shapes (K, M, 3)`` placed where
+    ``anchor (M, 3)`` (the predicted markers, in the same marker order) says the body is.
+
+    Each shape starts at the rigid fit of its markers onto the anchor's, so the prediction's
+    pose (which wing is which, where the head points) carries over and only the shape is
+    chosen afresh; a robust one-to-one ICP (scale shrinking from three truncations to one)
+    pulls it onto the points. Unlike :func:`locate_markers`, no orientation is tried that the
+    prediction rules out: a mirror-symmetric body cannot swap sides. Returns the best shape's
+    ``point_of (M,)`` (-1: none within ``truncation``) and its truncated cost
+    (:func:`labels_cost`)."""
+    k = shapes.shape[0]
+    ones = torch.ones(shapes.shape[:2], dtype=shapes.dtype, device=shapes.device)
+    rotation, translation = weighted_rigid(shapes, anchor.expand_as(shapes), ones)
+    points_np = points.cpu().numpy()
+    for scale in np.geomspace(3 * truncation, truncation, iterations):
+        moved = (shapes @ rotation.transpose(1, 2) + translation[:, None]).cpu().numpy()
+        nearest = np.empty(shapes.shape[:2], dtype=int)
+        distance = np.empty(shapes.shape[:2])
+        for b in range(k):
+            d2 = ((moved[b][:, None, :] - points_np[None]) ** 2).sum(-1)
+            rows, cols = linear_sum_assignment(np.minimum(d2, (3 * scale) ** 2))
+            nearest[b] = d2.argmin(-1)
+            nearest[b, rows] = cols
+            distance[b] = np.sqrt(d2[np.arange(d2.shape[0]), nearest[b]])
+        weight = torch.as_tensor(1.0 / (1.0 + (distance / scale) ** 2) ** 2, dtype=shapes.dtype,
+                                 device=shapes.device)
+        target = points[torch.as_tensor(nearest, device=shapes.device)]
+        rotation, translation = weighted_rigid(shapes, target, weight)
+    moved = (shapes @ rotation.transpose(1, 2) + translation[:, None]).cpu().numpy()
+    best_cost, best_labels = float("inf"), np.full(shapes.shape[1], -1)
+    for b in range(k):
+        point_of, _ = _one_to_one(moved[b], points_np, truncation)
+        cost = float(labels_cost(shapes[b:b + 1], points, point_of, truncation)[0])
+        if cost < best_cost:
+            best_cost, best_labels = cost, point_of
+    return best_labels, best_cost

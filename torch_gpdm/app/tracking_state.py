@@ -44,6 +44,13 @@ class TrackerSettings:
         initial_position: std of the base position at the first frame (data units; default
             three times ``marker_noise``; set it when tracking in images, where the marker noise
             is in pixels).
+        velocity_labels: unlabeled tracking only: also label each marker seen in the two frames
+            before by its own constant velocity, check those labels against the prior's shapes
+            at the predicted pose, and keep them where the prior's best shape explains them at
+            least as well as the tracker's own labels (:class:`~.tracking_assign.FrameLabels`);
+            points of markers with a velocity prediction are then not gated again by the
+            filter. For a prior trained on other flights, whose predictions miss by more than a
+            marker's own motion: far fewer wrong labels, at times fewer labels.
 
     ``marker_noise`` is in the observations' unit: data units for 3-D markers, pixels for
     detections in cameras.
@@ -57,6 +64,7 @@ class TrackerSettings:
     initial_velocity: float = 1.0
     initial_latent: float = 0.05
     initial_position: float | None = None
+    velocity_labels: bool = False
 
     def __post_init__(self):
         for name in ("marker_noise", "base_acceleration", "rotation_acceleration", "latent_noise_scale",
@@ -206,8 +214,11 @@ class TrackResult:
         coasted: ``(T,)`` bool, frames with no usable marker (the prior alone carried the track).
         rejected: ``(T, K)`` bool, observations seen but outside the gate (not used).
         extras: after ``unlabeled=True``: ``point_of (T, M)`` (each marker's point row, -1:
-            none), ``ambiguous_markers (T,)`` and ``unassigned_points (T,)`` counts, and
-            ``start`` (the first frame's :class:`~.tracking_locate.Located`, unless given).
+            none), ``ambiguous_markers (T,)`` and ``unassigned_points (T,)`` counts,
+            ``by_velocity (T, M)``, ``relocated (T,)`` and ``relabelled (T,)`` (see
+            :class:`~.tracking_assign.FrameLabels`), and ``start`` (the first frame's
+            :class:`~.tracking_locate.Located`, unless given). With ``velocity_labels`` the
+            points were gated when labelled and are not gated again (``rejected`` stays empty).
     """
 
     method: str
