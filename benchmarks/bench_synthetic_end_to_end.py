@@ -130,24 +130,30 @@ def main() -> None:
          coasted=int(result.coasted.sum()), **angle_error_deg(result.angles, truth_q, columns))
 
     # no labels at all: every frame's triangulated points, unnamed, labelled by the tracker itself
+    # (by its prediction; and with each marker's own velocity, checked by the prior's shapes)
     points_cm = torch.as_tensor(tracks.points * 100.0)
-    began = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        automatic = track(points_cm, model, tree, tree.point_names, method="iekf", unlabeled=True,
-                          settings=TrackerSettings(marker_noise=0.1, base_acceleration=0.05, rotation_acceleration=0.01))
-    tracked = time.perf_counter() - began
-    labelled_m = automatic.labelled(points_cm).numpy() / 100.0
-    given = np.isfinite(labelled_m).all(-1)
-    label_error_mm = 1000.0 * np.linalg.norm(labelled_m - truth_m, axis=-1)[given]
     # the ceiling: marker-frames with some triangulated point within 10 mm
     nearest_mm = 1000.0 * np.nanmin(np.linalg.norm(truth_m[:, :, None] - tracks.points[:, None], axis=-1), axis=-1)
-    emit(NAME, stage="labels", method="iekf_gpdm_prior_unlabeled", start_labelled=automatic.extras["start"].n_labelled,
-         triangulated_within_10mm=float((nearest_mm <= 10.0).mean()), labelled=float(given.mean()), wrong=float((label_error_mm > 10.0).mean()),
-         labelled_median_mm=float(np.median(label_error_mm)), ambiguous_frames=int((automatic.extras["ambiguous_markers"] > 0).sum()),
-         relocated_frames=int(automatic.extras["relocated"].sum()))
-    emit(NAME, stage="tracking", method="iekf_gpdm_prior", labels="automatic", seconds=round(tracked, 2),
-         coasted=int(automatic.coasted.sum()), **angle_error_deg(automatic.angles, truth_q, columns))
+    for velocity_labels in (False, True):
+        began = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            automatic = track(points_cm, model, tree, tree.point_names, method="iekf", unlabeled=True,
+                              settings=TrackerSettings(marker_noise=0.1, base_acceleration=0.05,
+                                                       rotation_acceleration=0.01, velocity_labels=velocity_labels))
+        tracked = time.perf_counter() - began
+        labelled_m = automatic.labelled(points_cm).numpy() / 100.0
+        given = np.isfinite(labelled_m).all(-1)
+        label_error_mm = 1000.0 * np.linalg.norm(labelled_m - truth_m, axis=-1)[given]
+        labels = "automatic_velocity" if velocity_labels else "automatic"
+        emit(NAME, stage="labels", method="iekf_gpdm_prior_unlabeled", velocity_labels=velocity_labels,
+             start_labelled=automatic.extras["start"].n_labelled,
+             triangulated_within_10mm=float((nearest_mm <= 10.0).mean()), labelled=float(given.mean()),
+             wrong=float((label_error_mm > 10.0).mean()), labelled_median_mm=float(np.median(label_error_mm)),
+             ambiguous_frames=int((automatic.extras["ambiguous_markers"] > 0).sum()),
+             relocated_frames=int(automatic.extras["relocated"].sum()))
+        emit(NAME, stage="tracking", method="iekf_gpdm_prior", labels=labels, seconds=round(tracked, 2),
+             coasted=int(automatic.coasted.sum()), **angle_error_deg(automatic.angles, truth_q, columns))
     began = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)

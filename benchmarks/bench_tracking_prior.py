@@ -24,7 +24,8 @@ reach of any filter with this prior (``reachable`` in the target line).
 Correspondence: each frame's visible markers, unlabeled, are labelled by the Hungarian
 assignment to each method's predictions (same frames for all); the fraction labelled right.
 Unlabeled tracking: the held-out trial's markers, shuffled in every frame, tracked with no
-labels at all (``track(..., unlabeled=True)``); the fraction labelled, and labelled right.
+labels at all (``track(..., unlabeled=True)``), by the tracker's prediction and with velocity labels
+(``TrackerSettings(velocity_labels=True)``); the fraction labelled, and labelled right.
 
 Prints JSON lines: one per (held-out trial, method), a summary per method over the held-out
 trials, and the target check (GPDM median <= 0.5 x constant acceleration); ``--in-sample`` adds
@@ -160,7 +161,7 @@ def correspondence_accuracy(predicted: torch.Tensor, markers: torch.Tensor, fram
     return {"correct": right / max(total, 1), "markers": total}
 
 
-def unlabeled_tracking(model, fitted, markers, settings, generator) -> dict:
+def unlabeled_tracking(model, fitted, markers, settings, generator, velocity_labels: bool = False) -> dict:
     """Track the trial with no labels at all: each frame's markers shuffled (and the empty ones
     dropped) go to ``track(..., unlabeled=True)``, which labels the first frame from the prior's
     poses and each later one by its prediction (gate 0.999: labelling needs one); the fraction of
@@ -173,13 +174,15 @@ def unlabeled_tracking(model, fitted, markers, settings, generator) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         result = track(points[first:], model, fitted.tree, fitted.fit.point_names, method="iekf", unlabeled=True,
-                       settings=dataclasses.replace(settings, gate_probability=min(settings.gate_probability, 0.999)))
+                       settings=dataclasses.replace(settings, gate_probability=min(settings.gate_probability, 0.999),
+                                                    velocity_labels=velocity_labels))
     point_of = torch.as_tensor(result.extras["point_of"])
     given = point_of >= 0
     truth_row = torch.argsort(order[first:], dim=1)  # the row each marker was shuffled to
     right = int((given & (point_of == truth_row)).sum())
     visible = int(torch.isfinite(markers[first:]).all(-1).sum())
     return {"labelled": int(given.sum()) / max(visible, 1), "right": right / max(int(given.sum()), 1),
+            "wrong_of_visible": (int(given.sum()) - right) / max(visible, 1),
             "start_labelled": result.extras["start"].n_labelled, "markers": m,
             "relocated_frames": int(result.extras["relocated"].sum()), "seconds": round(time.perf_counter() - began, 2)}
 
@@ -340,8 +343,11 @@ def main() -> None:
         for method in ("gpdm_prior_ukf", "gpdm_prior_iekf", "constant_velocity", "constant_acceleration"):
             emit(NAME, stage="correspondence", trial=number, in_sample=in_sample, method=method,
                  **correspondence_accuracy(predictions[method], markers, frames))
-        emit(NAME, stage="unlabeled_tracking", trial=number, in_sample=in_sample, method="gpdm_prior_iekf",
-             **unlabeled_tracking(model, fitted, markers, settings, generator))
+        for velocity_labels in (False, True):
+            emit(NAME, stage="unlabeled_tracking", trial=number, in_sample=in_sample, method="gpdm_prior_iekf",
+                 velocity_labels=velocity_labels,
+                 **unlabeled_tracking(model, fitted, markers, settings, torch.Generator().manual_seed(number),
+                                      velocity_labels))
         if args.gaps > 0 and not in_sample:
             for method, values in gap_filling(model, fitted, markers, settings, args.gaps,
                                               generator).items():
