@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from .tracking_locate import labels_cost, locate_markers, relabel_near
+from .tracking_locate import labels_cost, locate_markers, one_to_one_pairs, relabel_near
 from .tracking_measure import weighted_rigid
 
 __all__ = ["Assignment", "FrameLabels", "assign_detections"]
@@ -103,13 +103,8 @@ def _aligned_assignment(mean: torch.Tensor, cov: torch.Tensor, points: torch.Ten
     finest = min(spread, float(spacing.min(-1).values.median()) / 3)
     moved = mean
     for scale in np.geomspace(3 * spread, finest, iterations):
-        # one-to-one pairs (a truncated cost lets clutter and missing markers go unpaired):
-        # nearest points would let neighbours crowd onto one point and lock in a wrong shift
-        gaps = torch.cdist(moved, points)
-        rows, cols = linear_sum_assignment(np.minimum((gaps**2).cpu().numpy(), (3 * scale) ** 2))
-        nearest = gaps.argmin(-1).cpu().numpy()
-        nearest[rows] = cols
-        nearest = torch.as_tensor(nearest, device=mean.device)
+        rows, _ = one_to_one_pairs(moved.cpu().numpy(), points.cpu().numpy(), 3 * scale)
+        nearest = torch.as_tensor(rows, device=mean.device)
         distance = (moved - points[nearest]).norm(dim=-1)
         weight = 1.0 / (1.0 + (distance / scale) ** 2) ** 2
         rotation, translation = weighted_rigid(mean[None], points[nearest][None], weight[None])

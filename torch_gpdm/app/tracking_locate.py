@@ -25,7 +25,7 @@ from .tracking_measure import weighted_rigid
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Located", "labels_cost", "locate_markers", "relabel_near", "start_rotations"]
+__all__ = ["Located", "labels_cost", "locate_markers", "one_to_one_pairs", "relabel_near", "start_rotations"]
 
 
 @dataclass
@@ -57,6 +57,18 @@ def start_rotations(dtype=torch.float64, device=None) -> torch.Tensor:
     """``(84, 3, 3)``: the icosahedral (60) and octahedral (24) rotation groups."""
     matrices = np.concatenate([Rotation.create_group("I").as_matrix(), Rotation.create_group("O").as_matrix()])
     return torch.as_tensor(matrices, dtype=dtype, device=device)
+
+
+def one_to_one_pairs(moved: np.ndarray, points: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray]:
+    """A point of ``points (N, 3)`` for each of ``moved (M, 3)`` while ICP pulls a shape in:
+    its Hungarian partner under the cost ``min(d^2, cap^2)`` (one-to-one, so neighbours cannot
+    crowd onto one point and lock in a wrong shift; the cap lets clutter and missing markers go
+    unpaired), else its nearest point. Returns the rows ``(M,)`` and their distances ``(M,)``."""
+    d2 = ((moved[:, None, :] - points[None]) ** 2).sum(-1)
+    rows, cols = linear_sum_assignment(np.minimum(d2, cap**2))
+    nearest = d2.argmin(-1)
+    nearest[rows] = cols
+    return nearest, np.sqrt(d2[np.arange(d2.shape[0]), nearest])
 
 
 def _one_to_one(moved: np.ndarray, points: np.ndarray, truncation: float):
@@ -180,14 +192,9 @@ def relabel_near(shapes: torch.Tensor, anchor: torch.Tensor, points: torch.Tenso
     points_np = points.cpu().numpy()
     for scale in np.geomspace(3 * truncation, truncation, iterations):
         moved = (shapes @ rotation.transpose(1, 2) + translation[:, None]).cpu().numpy()
-        nearest = np.empty(shapes.shape[:2], dtype=int)
-        distance = np.empty(shapes.shape[:2])
-        for b in range(k):
-            d2 = ((moved[b][:, None, :] - points_np[None]) ** 2).sum(-1)
-            rows, cols = linear_sum_assignment(np.minimum(d2, (3 * scale) ** 2))
-            nearest[b] = d2.argmin(-1)
-            nearest[b, rows] = cols
-            distance[b] = np.sqrt(d2[np.arange(d2.shape[0]), nearest[b]])
+        pairs = [one_to_one_pairs(moved[b], points_np, 3 * scale) for b in range(k)]
+        nearest = np.stack([rows for rows, _ in pairs])
+        distance = np.stack([d for _, d in pairs])
         weight = torch.as_tensor(1.0 / (1.0 + (distance / scale) ** 2) ** 2, dtype=shapes.dtype,
                                  device=shapes.device)
         target = points[torch.as_tensor(nearest, device=shapes.device)]

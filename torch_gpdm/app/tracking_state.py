@@ -218,7 +218,8 @@ class TrackResult:
             ``by_velocity (T, M)``, ``relocated (T,)`` and ``relabelled (T,)`` (see
             :class:`~.tracking_assign.FrameLabels`), and ``start`` (the first frame's
             :class:`~.tracking_locate.Located`, unless given). With ``velocity_labels`` the
-            points were gated when labelled and are not gated again (``rejected`` stays empty).
+            points of markers with a velocity prediction were gated when labelled and are not
+            gated again (never ``rejected``).
     """
 
     method: str
