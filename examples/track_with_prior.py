@@ -5,7 +5,8 @@ wing's joint angles of one, saves it as a checkpoint, loads it as the prior for 
 (every 8th frame, about 120 fps) with a stretch of frames blanked out, and tracks it with the
 unscented Kalman filter: one-step prediction error, the coasted frames, and the gate for the frame
 after the last; then the same markers shuffled in every frame, named by the tracker itself
-(``unlabeled=True``). Needs ../shared/data/bat_brown_aeml_kinematics beside the checkout. With CI set
+(``unlabeled=True``), by its prediction and with velocity labels. Needs ../shared/data/bat_brown_aeml_kinematics
+beside the checkout. With CI set
 it uses fewer frames and a shorter fit (the same code paths).
 """
 
@@ -71,15 +72,19 @@ def main() -> None:
     order = torch.stack([torch.randperm(markers.shape[1], generator=generator) for _ in range(markers.shape[0])])
     points = torch.stack([frame[rows] for frame, rows in zip(markers, order)])
     first = int(torch.isfinite(points).all(-1).sum(-1).ge(3).nonzero()[0])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        unlabeled = track(points[first:], prior, test_fit.tree, test_fit.fit.point_names, unlabeled=True,
-                          settings=TrackerSettings(marker_noise=0.3, base_acceleration=0.3))
-    point_of = torch.as_tensor(unlabeled.extras["point_of"])
-    given = point_of >= 0
-    right = (point_of == torch.argsort(order[first:], dim=1)) & given
-    print(f"unlabeled: {int(given.sum())} of {int(torch.isfinite(markers[first:]).all(-1).sum())} visible markers "
-          f"labelled, {int(right.sum()) / max(int(given.sum()), 1):.1%} of them right")
+    # by the tracker's prediction, then also by each marker's own velocity (a prior from other flights)
+    for velocity_labels in (False, True):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            unlabeled = track(points[first:], prior, test_fit.tree, test_fit.fit.point_names, unlabeled=True,
+                              settings=TrackerSettings(marker_noise=0.3, base_acceleration=0.3,
+                                                       velocity_labels=velocity_labels))
+        point_of = torch.as_tensor(unlabeled.extras["point_of"])
+        given = point_of >= 0
+        right = (point_of == torch.argsort(order[first:], dim=1)) & given
+        print(f"unlabeled{' (velocity labels)' if velocity_labels else ''}: {int(given.sum())} of "
+              f"{int(torch.isfinite(markers[first:]).all(-1).sum())} visible markers labelled, "
+              f"{int(right.sum()) / max(int(given.sum()), 1):.1%} of them right")
 
 
 if __name__ == "__main__":
