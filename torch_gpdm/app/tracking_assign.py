@@ -48,6 +48,12 @@ class Assignment:
     ambiguous_markers: list[int]
     ambiguous_detections: list[int]
 
+    @classmethod
+    def of_labels(cls, detection_of: np.ndarray) -> Assignment:
+        """Labels ``detection_of (K,)`` found by the prior's shapes rather than by gates (no
+        distances, nothing reported ambiguous)."""
+        return cls(detection_of, np.where(detection_of >= 0, 0.0, np.nan), [], [], [])
+
 
 def assign_detections(mean: torch.Tensor, cov: torch.Tensor, detections, gate: float) -> Assignment:
     """Assign ``detections (N, d)`` to predicted observations ``mean (K, d)``, ``cov (K, d, d)``."""
@@ -181,8 +187,6 @@ class FrameLabels:
         if rows.size and markers.size:
             index = torch.as_tensor(markers, device=mean.device)
             offered = points[torch.as_tensor(rows, device=mean.device)]
-            # a first pass aligns the predictions (their shared pose error); a later one starts
-            # from a state the clear labels refined, and a few markers would align onto clutter
             by_velocity = 0
             prior_mean, prior_cov = mean, cov
             if not taken and self.velocity:
@@ -190,6 +194,8 @@ class FrameLabels:
                 by_velocity = int(self.by_velocity[t].sum())
             if by_velocity >= 3:
                 found, close = self._label_by_velocity(t, mean, cov, prior_mean, prior_cov, index, offered, gate)
+            # a first pass aligns the predictions (their shared pose error); a later one starts
+            # from a state the clear labels refined, and a few markers would align onto clutter
             elif taken:
                 found = assign_detections(mean[index], cov[index], offered, gate)
                 close = found.detection_of >= 0
@@ -200,8 +206,7 @@ class FrameLabels:
                     # the prediction explains too few pairs (the second frame, whose velocity
                     # is unknown, or a track gone astray): label the frame afresh
                     located = locate_markers(self.shapes, offered)
-                    found = Assignment(located.point_of, np.where(located.point_of >= 0, 0.0, np.nan),
-                                       [], [], [])
+                    found = Assignment.of_labels(located.point_of)
                     close = located.point_of >= 0
                     self.relocated[t] = True
             have = found.detection_of >= 0
@@ -288,7 +293,7 @@ class FrameLabels:
         point_of, cost = relabel_near(self.shapes, mean @ rotation[0].T + translation[0], points, truncation)
         current = float(labels_cost(self.shapes, points, found.detection_of, truncation).min())
         if cost < 0.75 * current - truncation**2:
-            return Assignment(point_of, np.where(point_of >= 0, 0.0, np.nan), [], [], []), True
+            return Assignment.of_labels(point_of), True
         detection_of = found.detection_of.copy()
         free = (detection_of < 0) & (point_of >= 0) & ~np.isin(point_of, detection_of)
         detection_of[free] = point_of[free]
