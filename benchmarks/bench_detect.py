@@ -19,11 +19,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from _common import emit
 
 from capture.detect import MarkerDetector
 from capture.media import av_available, write_media
 from capture.video import write_video
+
+from _common import emit
 
 
 def render_frames(count: int, markers: int, seed: int = 0) -> tuple[np.ndarray, list[np.ndarray]]:

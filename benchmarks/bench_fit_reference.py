@@ -13,10 +13,11 @@ import time
 import warnings
 
 import numpy as np
-from _common import SHARED_DATA, emit, require
 
 from torch_gpdm import GPDM
-from torch_gpdm.fit import fit
+from torch_gpdm.training import fit
+
+from _common import SHARED_DATA, emit, require
 
 ORIGINAL_OBJECTIVE = -3549.27
 

@@ -8,7 +8,7 @@ Stan's multi-chain estimator on the sampled trajectories (emcee's walkers taken 
 emcee's own autocorrelation-time ESS is printed too. Wall time includes warm-up / burn-in.
 
 HMC moves in the GP's standardised innovations by default (``--precondition innovations``,
-:mod:`torch_gpdm.reparam`: an exact bijection in which the target is a standard normal; its
+:mod:`torch_gpdm.sampling.reparam`: an exact bijection in which the target is a standard normal; its
 log-density is computed through the change of variables, log-Jacobian included). Its leapfrog
 follows the density's analytic gradient there, ``-eps`` (``--leapfrog-gradient analytic``, the
 default: one honest density evaluation per transition, for the Metropolis test, which keeps the
@@ -22,7 +22,7 @@ unmixed ensemble Stan's ESS counts the walkers' starting points (about half the 
 and emcee's autocorrelation time is under-estimated. So both runs are also scored against
 ground truth: ``--exact`` independent exact draws (standard normal innovations pushed through
 the exact transform) give each run's ESS from the errors of its means and second moments
-(:func:`torch_gpdm.diagnostics.ess_against_exact`), which needs no mixing assumption.
+(:func:`torch_gpdm.mcmc.diagnostics.ess_against_exact`), which needs no mixing assumption.
 ``speedup`` is the ratio of those ESS per second; ``speedup_stan`` the ratio of Stan's ESS per
 second, printed only when both runs have split R-hat < 1.1. Give emcee more time with
 ``--emcee-seconds``.
@@ -36,16 +36,14 @@ import warnings
 
 import numpy as np
 import torch
-from _common import SHARED_DATA, emit, require
 
-from torch_gpdm import GPDM, diagnostics
-from torch_gpdm.ensemble import run_emcee
-from torch_gpdm.reparam import InnovationWhitening
-from torch_gpdm.sampling import (
-    TrajectoryTarget,
-    exact_trajectories,
-    sample_trajectories,
-)
+from torch_gpdm import GPDM
+from torch_gpdm.mcmc import diagnostics
+from torch_gpdm.mcmc.ensemble import run_emcee
+from torch_gpdm.sampling.reparam import InnovationWhitening
+from torch_gpdm.sampling.trajectories import TrajectoryTarget, exact_trajectories, sample_trajectories
+
+from _common import SHARED_DATA, emit, require
 
 #: the split R-hat below which a run's ESS is trusted
 RHAT_OK = 1.1

@@ -10,11 +10,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from _common import SHARED_DATA, emit, require
-
-from kinematics.markers import read_marker_csv
+from capture.files import read_markers_csv
 from kinematics.skeletons import bat_wing
 from kinematics.trial import fit_trial
+
+from _common import SHARED_DATA, emit, require
 
 DATA = SHARED_DATA / "bat_brown_aeml_kinematics"
 
@@ -27,7 +27,7 @@ def main() -> None:
     args = parser.parse_args()
     require(DATA)
     for trial in args.trials:
-        trajectory = read_marker_csv(require(DATA / f"BatData_Riskin_Cynopterus_{trial}.csv"))
+        trajectory = read_markers_csv(require(DATA / f"BatData_Riskin_Cynopterus_{trial}.csv"))
         started = time.perf_counter()
         report = fit_trial(bat_wing("R"), trajectory, calibration=args.calibration).report()
         emit("kinematics_fit_right_wing", trial=f"Cynopterus_{trial}", frames=report["frames"],
@@ -37,12 +37,12 @@ def main() -> None:
              calibration=args.calibration, target_median_cm=0.3, target_p95_cm=0.8)
         # held out: calibrate on the first half, fit the second half with those constants fixed
         half = trajectory.n_frames // 2
-        calibrated = fit_trial(bat_wing("R"), trajectory.frames(0, half), calibration=args.calibration).tree
-        held = fit_trial(calibrated, trajectory.frames(half, None), calibration="none").report()
+        calibrated = fit_trial(bat_wing("R"), trajectory.rows(0, half), calibration=args.calibration).tree
+        held = fit_trial(calibrated, trajectory.rows(half, None), calibration="none").report()
         emit("kinematics_fit_right_wing_held_out", trial=f"Cynopterus_{trial}", frames=held["frames"],
              median_residual_cm=held["median_residual"], p95_residual_cm=held["p95_residual"],
              calibrated_on="first half", calibration=args.calibration)
-    trajectory = read_marker_csv(require(DATA / "BatData_Riskin_Cynopterus_05.csv")).frames(0, args.frames)
+    trajectory = read_markers_csv(require(DATA / "BatData_Riskin_Cynopterus_05.csv")).rows(0, args.frames)
     started = time.perf_counter()
     report = fit_trial(bat_wing("R"), trajectory, calibration=args.calibration).report()
     emit("kinematics_fit_500_frames", trial="Cynopterus_05", frames=report["frames"],

@@ -7,9 +7,10 @@ from __future__ import annotations
 import argparse
 
 import torch
-from _common import best_of, emit
 
-from kinematics.skeletons import bat_skeleton, to_urdf
+from kinematics import bat_skeleton, to_urdf
+
+from _common import best_of, emit
 
 
 def main() -> None:

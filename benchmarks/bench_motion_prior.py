@@ -11,10 +11,11 @@ import argparse
 import warnings
 
 import torch
-from _common import best_of, emit
 
 from torch_gpdm import GPDM
-from torch_gpdm.synthetic import synthetic_bat_flight
+from torch_gpdm.datasets.synthetic import synthetic_bat_flight
+
+from _common import best_of, emit
 
 
 def main() -> None:

@@ -7,9 +7,10 @@ import argparse
 import math
 
 import torch
-from _common import best_of, emit
 
 from torch_gpdm import GPDM
+
+from _common import best_of, emit
 
 
 def synthetic_observations(frames: int, dims: int, generator: torch.Generator) -> torch.Tensor:

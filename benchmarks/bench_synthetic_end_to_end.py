@@ -1,6 +1,6 @@
 """Synthetic end to end: rendered videos -> detections -> 3-D markers -> tracking with a GPDM prior.
 
-Truth: the built-in synthetic flight (:func:`torch_gpdm.synthetic.synthetic_bat_flight`) drives
+Truth: the built-in synthetic flight (:func:`torch_gpdm.datasets.synthetic.synthetic_bat_flight`) drives
 the right wing of the bat skeleton (``kinematics.bat_wing("R")``, 12 markers); the wing is held in
 place, as in a wind tunnel, and scaled to metres. Seeds ``--train`` make the flights a GPDM
 prior (q=3, second order) learns the joint angles of; seed ``--test`` is rendered through a ring
@@ -10,7 +10,7 @@ background, merged blobs where markers cross), then detected, matched, linked an
 unnamed tracks are labelled once, at their first frame, by the nearest true marker (a person's
 one click per track); the tracker (iterated EKF) with the prior then estimates the joint angles.
 Then again with no labels at all: every frame's triangulated points go to the tracker unnamed
-(``track(..., unlabeled=True)``), which labels the first frame from the prior's poses and every
+(``track_markers(..., unlabeled=True)``), which labels the first frame from the prior's poses and every
 frame after by its own prediction; scored by how many labelled points sit on the right marker.
 
 Scores (degrees, over the joints the prior models and the frames tracked): the tracker's joint
@@ -28,15 +28,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import emit
 
 from capture.synthetic_rig import ring_rig, write_session
 from kinematics import bat_wing
 from kinematics.fitting import fit_joint_angles
 from torch_gpdm import GPDM
-from torch_gpdm.app.pipeline_sources import detect_and_triangulate, wing_joint_values
-from torch_gpdm.app.tracking import TrackerSettings, track
-from torch_gpdm.synthetic import synthetic_bat_flight
+from torch_gpdm.app.measurement import track_markers
+from torch_gpdm.app.pipeline.sources import detect_and_triangulate, wing_joint_values
+from torch_gpdm.datasets.synthetic import synthetic_bat_flight
+from torch_gpdm.tracking import TrackerSettings
+
+from _common import emit
 
 NAME = "synthetic_end_to_end"
 
@@ -123,8 +125,8 @@ def main() -> None:
     began = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        result = track(markers_cm, model, tree, tree.point_names, method="iekf",
-                       settings=TrackerSettings(marker_noise=0.1, base_acceleration=0.05, rotation_acceleration=0.01))
+        settings = TrackerSettings(marker_noise=0.1, base_acceleration=0.05, rotation_acceleration=0.01)
+        result = track_markers(markers_cm, model, tree, tree.point_names, method="iekf", settings=settings)
     tracked = time.perf_counter() - began
     emit(NAME, stage="tracking", method="iekf_gpdm_prior", labels="one_click_per_track", seconds=round(tracked, 2),
          coasted=int(result.coasted.sum()), **angle_error_deg(result.angles, truth_q, columns))
@@ -138,8 +140,8 @@ def main() -> None:
         began = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            automatic = track(points_cm, model, tree, tree.point_names, method="iekf", unlabeled=True,
-                              settings=TrackerSettings(marker_noise=0.1, base_acceleration=0.05,
+            automatic = track_markers(points_cm, model, tree, tree.point_names, method="iekf", unlabeled=True,
+                                      settings=TrackerSettings(marker_noise=0.1, base_acceleration=0.05,
                                                        rotation_acceleration=0.01, velocity_labels=velocity_labels))
         tracked = time.perf_counter() - began
         labelled_m = automatic.labelled(points_cm).numpy() / 100.0

@@ -24,7 +24,7 @@ reach of any filter with this prior (``reachable`` in the target line).
 Correspondence: each frame's visible markers, unlabeled, are labelled by the Hungarian
 assignment to each method's predictions (same frames for all); the fraction labelled right.
 Unlabeled tracking: the held-out trial's markers, shuffled in every frame, tracked with no
-labels at all (``track(..., unlabeled=True)``), by the tracker's prediction and with velocity labels
+labels at all (``track_markers(..., unlabeled=True)``), by the tracker's prediction and with velocity labels
 (``TrackerSettings(velocity_labels=True)``); the fraction labelled, and labelled right.
 
 Prints JSON lines: one per (held-out trial, method), a summary per method over the held-out
@@ -42,14 +42,17 @@ import warnings
 
 import numpy as np
 import torch
-from _common import SHARED_DATA, emit, require
 from scipy.interpolate import CubicSpline
 from scipy.optimize import linear_sum_assignment
 
-from kinematics import bat_wing, fit_trial, read_marker_csv
+from capture.files import read_markers_csv
+from kinematics import bat_wing, fit_trial
 from torch_gpdm import GPDM
-from torch_gpdm.app.tracking import TrackerSettings, track
-from torch_gpdm.app.tracking_measure import MarkerMeasurement, fit_rigid
+from torch_gpdm.app.measurement import SkeletonMeasurement, track_markers
+from torch_gpdm.tracking import TrackerSettings
+from torch_gpdm.tracking.measurement import fit_rigid
+
+from _common import SHARED_DATA, emit, require
 
 DATA = SHARED_DATA / "bat_brown_aeml_kinematics"
 NAME = "tracking_prior"
@@ -60,11 +63,11 @@ def load_trial(number: int, step: int):
     smoothness pass can act: the joint angles are far steadier than when fitted at 120 fps),
     then every ``step``-th frame: ``(fit, angles (T, J), markers (T, M, 3))``."""
     path = require(DATA / f"BatData_Riskin_Cynopterus_{number:02d}.csv")
-    full = read_marker_csv(path)
+    full = read_markers_csv(path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         fitted = fit_trial(bat_wing("R"), full, smoothness=1.0)
-    markers = torch.as_tensor(full.select(fitted.fit.marker_names).positions[::step])
+    markers = torch.as_tensor(full.select(fitted.fit.marker_names).points[::step])
     return fitted, fitted.fit.angles.detach()[::step], markers
 
 
@@ -163,7 +166,7 @@ def correspondence_accuracy(predicted: torch.Tensor, markers: torch.Tensor, fram
 
 def unlabeled_tracking(model, fitted, markers, settings, generator, velocity_labels: bool = False) -> dict:
     """Track the trial with no labels at all: each frame's markers shuffled (and the empty ones
-    dropped) go to ``track(..., unlabeled=True)``, which labels the first frame from the prior's
+    dropped) go to ``track_markers(..., unlabeled=True)``, which labels the first frame from the prior's
     poses and each later one by its prediction (gate 0.999: labelling needs one); the fraction of
     visible markers labelled, and of those labelled right (checked against the shuffle)."""
     frames, m, _ = markers.shape
@@ -173,9 +176,10 @@ def unlabeled_tracking(model, fitted, markers, settings, generator, velocity_lab
     began = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        result = track(points[first:], model, fitted.tree, fitted.fit.point_names, method="iekf", unlabeled=True,
-                       settings=dataclasses.replace(settings, gate_probability=min(settings.gate_probability, 0.999),
-                                                    velocity_labels=velocity_labels))
+        unlabeled_settings = dataclasses.replace(settings, gate_probability=min(settings.gate_probability, 0.999),
+                                                 velocity_labels=velocity_labels)
+        result = track_markers(points[first:], model, fitted.tree, fitted.fit.point_names, method="iekf",
+                               unlabeled=True, settings=unlabeled_settings)
     point_of = torch.as_tensor(result.extras["point_of"])
     given = point_of >= 0
     truth_row = torch.argsort(order[first:], dim=1)  # the row each marker was shuffled to
@@ -194,7 +198,7 @@ def manifold_floor(model, fitted, markers: torch.Tensor, rounds: int = 4) -> tor
     pushed through the same model) comes no closer to a frame's markers in least squares (up to
     the local optima of this search), so these errors bound what the GPDM prior can reach. Returns ``(T, M)``
     Euclidean errors (NaN: not visible, or a frame with fewer than 3 markers)."""
-    measurement = MarkerMeasurement(model, fitted.tree, fitted.fit.point_names)
+    measurement = SkeletonMeasurement(model, fitted.tree, fitted.fit.point_names)
     latents = model.X.detach()
     shapes = measurement.local(latents)  # (K, M, 3)
     seen = torch.isfinite(markers).all(-1)
@@ -239,7 +243,7 @@ def gap_filling(model, fitted, markers, settings, fraction, generator):
     observed[hide] = float("nan")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        result = track(observed, model, fitted.tree, fitted.fit.point_names, method="iekf", settings=settings)
+        result = track_markers(observed, model, fitted.tree, fitted.fit.point_names, method="iekf", settings=settings)
     out = {"tracker_iekf": errors(result.markers, markers, hide)}
     frames = np.arange(markers.shape[0])
     for kind in ("linear", "spline"):
@@ -311,8 +315,8 @@ def main() -> None:
             began = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)
-                results[method] = track(markers, model, fitted.tree, fitted.fit.point_names, method=method,
-                                        settings=settings)
+                results[method] = track_markers(markers, model, fitted.tree, fitted.fit.point_names, method=method,
+                                                settings=settings)
             seconds[method] = time.perf_counter() - began
         seen = torch.isfinite(markers).all(-1)
         scored = seen.clone()

@@ -15,11 +15,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import SHARED_DATA, best_of, emit
 
 from capture.correspond import match_frame
 from capture.synthetic_rig import flapping_markers, ring_rig, write_session
 from capture.triangulate import triangulate
+
+from _common import SHARED_DATA, best_of, emit
 
 
 def bench_triangulate(cameras: int, points: int, repeats: int) -> None:

@@ -21,9 +21,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .io import load_manifest_file
+from .files import load_manifest_file
 
-__all__ = ["BoardDetections", "CharucoBoard", "Checkerboard", "load_board"]
+__all__ = ["Board", "BoardDetections", "CharucoBoard", "Checkerboard", "load_board"]
 
 
 def _gray(image) -> np.ndarray:
@@ -35,7 +35,7 @@ def _gray(image) -> np.ndarray:
     return image
 
 
-class _Board:
+class Board:
     inverted: bool = False
 
     def _detect_plain(self, gray) -> tuple[np.ndarray, np.ndarray]:
@@ -85,7 +85,7 @@ class _Board:
 
 
 @dataclass
-class CharucoBoard(_Board):
+class CharucoBoard(Board):
     """A ChArUco board: ``columns x rows`` squares of side ``square`` (m), ArUco markers of side
     ``marker`` (m) from ``dictionary``; corners are the ``(columns-1) x (rows-1)`` inner corners."""
 
@@ -131,7 +131,7 @@ class CharucoBoard(_Board):
 
 
 @dataclass
-class Checkerboard(_Board):
+class Checkerboard(Board):
     """A plain checkerboard with ``columns x rows`` *inner* corners, squares of side ``square`` (m).
 
     It has no orientation marks: corner ids follow OpenCV's detection order."""
@@ -163,7 +163,7 @@ class Checkerboard(_Board):
         return super().detect(image, mirror=False, min_corners=min_corners)
 
 
-def load_board(source) -> _Board:
+def load_board(source) -> Board:
     """A board from a dict or a TOML/JSON file.
 
     Accepts caliscope's ``charuco.toml`` (``columns``, ``rows``, ``dictionary``,
@@ -224,7 +224,7 @@ class BoardDetections:
         return {cam: int(sum(len(ids) for ids, _ in frames.values())) for cam, frames in self.data.items()}
 
     def save_csv(self, path) -> Path:
-        from .io import write_csv
+        from .files import write_csv
 
         rows = [(frame, cam, int(i), float(x), float(y)) for cam, frames in self.data.items()
                 for frame, (ids, xy) in sorted(frames.items()) for i, (x, y) in zip(ids, xy)]

@@ -25,15 +25,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .boards import BoardDetections, Checkerboard, _Board
-from .cameras import (
-    Camera,
-    CameraRig,
-    project_points,
-    rodrigues,
-    rotation_angle_deg,
-    rotation_vector,
-)
+from .boards import Board, BoardDetections, Checkerboard
+from .cameras import Camera, CameraRig, project_points, rodrigues, rotation_angle_deg, rotation_vector
+from .distortion import distort
 from .errors import CalibrationError
 
 log = logging.getLogger(__name__)
@@ -41,7 +35,7 @@ log = logging.getLogger(__name__)
 __all__ = ["ExtrinsicCalibration", "board_pose", "calibrate_extrinsics", "calibrate_intrinsics", "compare_rigs"]
 
 
-def _spread_ok(board: _Board, ids) -> bool:
+def _spread_ok(board: Board, ids) -> bool:
     """True when the corners span two dimensions (not all on one line)."""
     pts = board.object_points(ids)[:, :2]
     if len(pts) < 4:
@@ -60,7 +54,7 @@ class ViewPose:
     n: int
 
 
-def board_pose(board: _Board, ids, corners, camera: Camera, min_corners: int = 6) -> ViewPose | None:
+def board_pose(board: Board, ids, corners, camera: Camera, min_corners: int = 6) -> ViewPose | None:
     """The board's pose in ``camera`` from one detection, or ``None`` if it cannot be trusted."""
     ids = np.asarray(ids)
     if len(ids) < min_corners or not _spread_ok(board, ids):
@@ -83,7 +77,7 @@ def board_pose(board: _Board, ids, corners, camera: Camera, min_corners: int = 6
     return best
 
 
-def calibrate_intrinsics(detections: dict, board: _Board, size, *, name: str = "cam", max_views: int = 40,
+def calibrate_intrinsics(detections: dict, board: Board, size, *, name: str = "cam", max_views: int = 40,
                          min_corners: int = 6, flags: int = 0) -> tuple[Camera, float]:
     """Intrinsics (K and 5 distortions) of one camera from its board detections.
 
@@ -167,14 +161,11 @@ def _project_obs(Xc, fx, fy, cx, cy, skew, dist):
     z = Xc[:, 2]
     x, y = Xc[:, 0] / z, Xc[:, 1] / z
     k1, k2, p1, p2, k3 = dist.T
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    xd, yd = distort(x, y, k1, k2, p1, p2, k3)
     return np.stack([fx * xd + skew * yd + cx, fy * yd + cy], axis=1)
 
 
-def calibrate_extrinsics(rig: CameraRig, detections, board: _Board, *, reference: str | None = None,
+def calibrate_extrinsics(rig: CameraRig, detections, board: Board, *, reference: str | None = None,
                          min_corners: int = 6, max_view_rms: float = 5.0, loss: str = "soft_l1",
                          f_scale: float = 1.0, outlier_px: float | None = None, max_frames: int | None = None
                          ) -> ExtrinsicCalibration:

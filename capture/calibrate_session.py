@@ -13,7 +13,7 @@ import logging
 
 import numpy as np
 
-from .boards import BoardDetections, _Board, load_board
+from .boards import Board, BoardDetections, load_board
 from .calibrate import ExtrinsicCalibration, calibrate_extrinsics, calibrate_intrinsics
 from .cameras import CameraRig
 from .errors import CalibrationError
@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 __all__ = ["board_check", "calibrate_session", "detect_board_corners"]
 
 
-def detect_board_corners(session, board: _Board, *, start: int | None = None, stop: int | None = None,
+def detect_board_corners(session, board: Board, *, start: int | None = None, stop: int | None = None,
                          step: int = 1, progress: bool = False) -> BoardDetections:
     """Board corners in every camera of ``session`` for session frames ``start:stop:step``."""
     if step < 1:
@@ -46,7 +46,7 @@ def detect_board_corners(session, board: _Board, *, start: int | None = None, st
     return detections
 
 
-def board_check(rig: CameraRig, detections: BoardDetections, board: _Board, *,
+def board_check(rig: CameraRig, detections: BoardDetections, board: Board, *,
                 threshold: float | None = None) -> dict:
     """Triangulate every board corner seen by >= 2 cameras with ``rig`` and report the reprojection
     errors (px) and the distances between corners one square apart (the recovered square size).
@@ -94,7 +94,8 @@ def calibrate_session(session, *, board=None, intrinsics=None, calibrate_intrins
         ``(calibration, detections, report)``; the report holds the corner counts, the bundle
         adjustment's statistics and ``board_check``.
     """
-    board = board if isinstance(board, _Board) else load_board(board if board is not None else _need(session.board, "board"))
+    if not isinstance(board, Board):
+        board = load_board(board if board is not None else _need(session.board, "board"))
     if detections is None:
         detections = detect_board_corners(session, board, step=step, progress=progress)
     source = intrinsics if intrinsics is not None else session.calibration

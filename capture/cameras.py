@@ -22,7 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .io import atomic_write, load_toml, write_toml
+from .distortion import distort
+from .files import atomic_write, load_toml, write_toml
 
 __all__ = ["Camera", "CameraRig", "project_points", "rodrigues", "rotation_angle_deg", "rotation_vector"]
 
@@ -67,10 +68,7 @@ def project_points(points, matrix, distortions, rotation, translation) -> np.nda
     with np.errstate(invalid="ignore", divide="ignore"):
         x, y = cam[..., 0] / z, cam[..., 1] / z
     k1, k2, p1, p2, k3 = np.asarray(distortions, dtype=np.float64)[:5]
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    xd, yd = distort(x, y, k1, k2, p1, p2, k3)
     K = np.asarray(matrix)
     u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
     v = K[1, 1] * yd + K[1, 2]

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .cameras import CameraRig
+from .distortion import distort
 from .triangulate import triangulate_normalized
 
 __all__ = ["FrameMatches", "epipolar_distances", "match_frame"]
@@ -105,10 +106,7 @@ class _Solver:
         with np.errstate(invalid="ignore", divide="ignore"):
             x, y = cam[..., 0] / z, cam[..., 1] / z
         k1, k2, p1, p2, k3 = (d[:, None] for d in self.distortions.T)
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        xd, yd = distort(x, y, k1, k2, p1, p2, k3)
         K = self.matrices[:, None]
         u = K[..., 0, 0] * xd + K[..., 0, 1] * yd + K[..., 0, 2]
         v = K[..., 1, 1] * yd + K[..., 1, 2]

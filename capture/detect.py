@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .io import write_csv
+from .files import write_csv
 
 __all__ = ["Blobs", "DetectionTable", "MarkerDetector", "iterative_threshold", "median_background"]
 

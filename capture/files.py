@@ -1,7 +1,17 @@
-"""Atomic file output for `capture`: a crash never leaves a half-written file behind.
+"""The files ``capture`` owns, and the marker-trajectory type it hands downstream.
 
-`capture` sits upstream of the other packages and imports neither (ARCHITECTURE.md), so it
-keeps its own copy of these few lines rather than importing `torch_gpdm.files` (and torch).
+* Atomic output (:func:`atomic_write`, :func:`write_csv`, :func:`write_json`, :func:`write_toml`):
+  every file is written to a temporary file beside its target and renamed into place only once
+  complete, so a crash never leaves a half-written file.
+* The one TOML policy of ``capture`` and ``kinematics``: read with ``tomllib`` (the ``tomli``
+  package on Python 3.10, a declared dependency there), written by :func:`dump_toml`.
+* :class:`MarkerTrajectories`: named 3-D marker trajectories ``(T, M, 3)``, the hand-off from
+  capture to ``kinematics``, with its formats: CSV in the layout of the AEML bat data
+  (``<marker>_X,<marker>_Y,<marker>_Z`` columns, one row per frame, ``NaN`` or an empty field
+  where a marker is missing, no time column) and NPZ.
+
+``capture`` sits upstream of the other packages and imports neither (ARCHITECTURE.md), so this
+module is the part of it that ``kinematics`` reads.
 """
 
 from __future__ import annotations
@@ -9,10 +19,46 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
+import sys
 import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # Python 3.10: the same parser, as the declared 'tomli' dependency
+    import tomli as tomllib
+
+__all__ = [
+    "MarkerTrajectories",
+    "atomic_write",
+    "dump_toml",
+    "existing_file",
+    "load_manifest_file",
+    "load_toml",
+    "parse_toml",
+    "read_markers_csv",
+    "write_csv",
+    "write_json",
+    "write_markers_csv",
+    "write_toml",
+]
+
+
+def existing_file(path) -> Path:
+    """``path`` as a ``Path``, or ``FileNotFoundError`` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"file not found: {path}")
+    return path
+
+
+# --------------------------------------------------------------------------- atomic output
 
 def _current_umask() -> int:
     mask = os.umask(0)
@@ -39,8 +85,7 @@ def atomic_write(path, write, *, binary: bool = True) -> Path:
     return path
 
 
-def write_json(path, payload: dict) -> Path:
-    """Pretty JSON, atomically."""
+def _write_json_text(path, payload) -> Path:
     text = json.dumps(payload, indent=2, sort_keys=False, default=float)
     return atomic_write(path, lambda stream: stream.write(text + "\n"), binary=False)
 
@@ -52,3 +97,278 @@ def write_csv(path, header: list[str], rows) -> Path:
     writer.writerow(header)
     writer.writerows(rows)
     return atomic_write(path, lambda stream: stream.write(buffer.getvalue()), binary=False)
+
+
+def _plain(value):
+    """numpy scalars and arrays, and paths -> plain Python values, for JSON and TOML."""
+    if isinstance(value, np.ndarray):
+        return [_plain(v) for v in value.tolist()] if value.dtype == object else value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def write_json(path, payload) -> Path:
+    """Pretty JSON, atomically; numpy values and paths become plain values."""
+    return _write_json_text(path, _plain(payload))
+
+
+# --------------------------------------------------------------------------- TOML
+
+def _toml_key(key: str) -> str:
+    key = str(key)
+    if key and all(c.isalnum() or c in "_-" for c in key):
+        return key
+    return json.dumps(key)
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, (np.ndarray, np.generic, Path)):
+        value = _plain(value)
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def _is_table_list(value) -> bool:
+    return isinstance(value, (list, tuple)) and bool(value) and all(isinstance(v, dict) for v in value)
+
+
+def _dump_table(lines: list[str], prefix: str, table: dict) -> None:
+    scalars = {k: v for k, v in table.items() if v is not None and not isinstance(v, dict) and not _is_table_list(v)}
+    for key, value in scalars.items():
+        lines.append(f"{_toml_key(key)} = {_toml_value(value)}")
+    for key, value in table.items():
+        name = f"{prefix}.{_toml_key(key)}" if prefix else _toml_key(key)
+        if isinstance(value, dict):
+            lines.append("")
+            lines.append(f"[{name}]")
+            _dump_table(lines, name, value)
+        elif _is_table_list(value):
+            for item in value:
+                lines.append("")
+                lines.append(f"[[{name}]]")
+                _dump_table(lines, name, item)
+
+
+def dump_toml(data: dict, *, header: str | None = None) -> str:
+    """TOML text of a nested dict of tables, arrays of tables and plain values (``None`` is skipped),
+    after the comment line ``header`` if given."""
+    lines: list[str] = []
+    _dump_table(lines, "", data)
+    text = "\n".join(lines).lstrip("\n") + "\n"
+    return f"{header}\n{text}" if header else text
+
+
+def write_toml(path, data: dict, *, header: str | None = None) -> Path:
+    """``dump_toml(data, header=header)`` written atomically."""
+    text = dump_toml(data, header=header)
+    return atomic_write(path, lambda stream: stream.write(text), binary=False)
+
+
+def parse_toml(text: str, source: str = "TOML") -> dict:
+    """Parse TOML text; ``ValueError`` naming ``source`` when it is not valid TOML."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"{source}: not valid TOML: {error}") from None
+
+
+def load_toml(path) -> dict:
+    """Parse a TOML file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {path}")
+    return parse_toml(path.read_text(), str(path))
+
+
+def load_manifest_file(path) -> dict:
+    """A ``.toml`` or ``.json`` file as a dict."""
+    path = Path(path)
+    if path.suffix.lower() == ".json":
+        if not path.is_file():
+            raise FileNotFoundError(f"no such file: {path}")
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: not valid JSON: {error}") from None
+    return load_toml(path)
+
+
+# --------------------------------------------------------------------------- marker trajectories
+
+def _listing(names: Sequence[str], limit: int = 8) -> str:
+    names = list(names)
+    shown = ", ".join(names[:limit])
+    return shown + (f", ... ({len(names)} in all)" if len(names) > limit else "")
+
+
+@dataclass
+class MarkerTrajectories:
+    """Named 3-D marker trajectories.
+
+    Attributes:
+        names: the ``M`` marker names.
+        points: ``(T, M, 3)`` float64 positions (metres from a calibration by default, the source
+            file's units otherwise), NaN where a marker is missing.
+        frames: ``(T,)`` frame numbers of the rows in the recording (0-based; default ``0..T-1``).
+        frame_rate: frames per second, or ``None`` when unknown.
+        errors: optional ``(T, M, C)`` reprojection errors in pixels (NaN where a camera was not used).
+        cameras: the ``C`` camera names of ``errors``.
+        source: where the data came from (for messages and reports).
+    """
+
+    names: list[str]
+    points: np.ndarray
+    frames: np.ndarray | None = None
+    frame_rate: float | None = None
+    errors: np.ndarray | None = None
+    cameras: list[str] = field(default_factory=list)
+    source: str = "markers"
+
+    def __post_init__(self):
+        self.names = [str(n) for n in self.names]
+        self.points = np.asarray(self.points, dtype=np.float64)
+        if self.points.ndim != 3 or self.points.shape[2] != 3:
+            raise ValueError(f"{self.source}: marker points must be (T, M, 3), got shape {self.points.shape}")
+        if len(self.names) != self.points.shape[1]:
+            raise ValueError(f"{self.source}: {len(self.names)} names for {self.points.shape[1]} markers")
+        if len(set(self.names)) != len(self.names):
+            raise ValueError(f"{self.source}: marker names must be unique; they repeat: {_listing(self.names)}")
+        if np.isinf(self.points).any():
+            raise ValueError(f"{self.source}: marker points hold inf; mark missing values with NaN")
+        if self.frames is None:
+            self.frames = np.arange(self.points.shape[0])
+        self.frames = np.asarray(self.frames, dtype=np.int64)
+        if self.frames.shape != (self.points.shape[0],):
+            raise ValueError(f"{self.source}: frames must be ({self.points.shape[0]},), got {self.frames.shape}")
+
+    @property
+    def n_frames(self) -> int:
+        return self.points.shape[0]
+
+    def marker(self, name: str) -> np.ndarray:
+        """``(T, 3)`` trajectory of one marker."""
+        if name not in self.names:
+            raise ValueError(f"unknown marker {name!r}; markers: {', '.join(self.names)}")
+        return self.points[:, self.names.index(name)]
+
+    def _with(self, names, points, rows) -> MarkerTrajectories:
+        errors = None if self.errors is None else self.errors[rows]
+        if errors is not None and names is not self.names:
+            errors = errors[:, [self.names.index(n) for n in names]]
+        return MarkerTrajectories(list(names), points, self.frames[rows], self.frame_rate, errors,
+                                  list(self.cameras), self.source)
+
+    def select(self, names: Sequence[str]) -> MarkerTrajectories:
+        """Only the markers ``names`` (in that order); ``ValueError`` naming unknown ones."""
+        unknown = [n for n in names if n not in self.names]
+        if unknown:
+            raise ValueError(f"{self.source}: unknown marker(s) {_listing(unknown)} "
+                             f"(markers: {_listing(self.names)})")
+        idx = [self.names.index(n) for n in names]
+        return self._with(list(names), self.points[:, idx], slice(None))
+
+    def rows(self, start: int | None = None, stop: int | None = None, step: int | None = None) -> MarkerTrajectories:
+        """Rows ``start:stop:step`` (positions in this trajectory, not frame numbers)."""
+        rows = slice(start, stop, step)
+        return self._with(self.names, self.points[rows], rows)
+
+    def save_csv(self, path) -> Path:
+        return write_markers_csv(path, self.names, self.points)
+
+    def save_npz(self, path) -> Path:
+        payload = {"names": np.array(self.names), "points": self.points, "frames": self.frames,
+                   "frame_rate": np.array(np.nan if self.frame_rate is None else self.frame_rate),
+                   "cameras": np.array(self.cameras, dtype=str)}
+        if self.errors is not None:
+            payload["errors"] = self.errors
+
+        def write(stream):
+            np.savez_compressed(stream, **payload)
+
+        return atomic_write(path, write)
+
+    @classmethod
+    def load_npz(cls, path) -> MarkerTrajectories:
+        path = existing_file(path)
+        with np.load(path, allow_pickle=False) as data:
+            rate = float(data["frame_rate"])
+            return cls(names=[str(n) for n in data["names"]], points=data["points"], frames=data["frames"],
+                       frame_rate=None if math.isnan(rate) else rate,
+                       errors=data.get("errors", None),
+                       cameras=[str(c) for c in data["cameras"]], source=str(path))
+
+    @classmethod
+    def load_csv(cls, path, frame_rate: float | None = None) -> MarkerTrajectories:
+        return read_markers_csv(path, frame_rate=frame_rate)
+
+
+def _number(value: float) -> str:
+    return "NaN" if math.isnan(value) else f"{float(value):.12g}"  # 12 significant digits
+
+
+def write_markers_csv(path, names: list[str], points) -> Path:
+    """Write ``(T, M, 3)`` points as ``<marker>_X,<marker>_Y,<marker>_Z`` columns (NaN as ``NaN``)."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 3 or points.shape[1:] != (len(names), 3):
+        raise ValueError(f"points must be (T, {len(names)}, 3) for {len(names)} names, got {points.shape}")
+    header = [f"{name}_{axis}" for name in names for axis in "XYZ"]
+    rows = ([_number(v) for v in row] for row in points.reshape(points.shape[0], -1))
+    return write_csv(path, header, rows)
+
+
+def _is_marker_header(header: list[str]) -> bool:
+    """True for headers made of ``<marker>_X, <marker>_Y, <marker>_Z`` triplets."""
+    if not header or len(header) % 3:
+        return False
+    for i in range(0, len(header), 3):
+        stem = header[i][:-2]
+        if not stem or header[i:i + 3] != [stem + axis for axis in ("_X", "_Y", "_Z")]:
+            return False
+    return True
+
+
+def read_markers_csv(path, *, frame_rate: float | None = None) -> MarkerTrajectories:
+    """A marker CSV written by :func:`write_markers_csv` or AEML's (empty fields and ``NaN`` are
+    missing markers; blank lines are skipped); ``ValueError`` naming the line that is not numbers."""
+    path = existing_file(path)
+    with open(path, newline="") as stream:
+        reader = csv.reader(stream)
+        header = [h.strip() for h in next(reader, None) or []]
+        if not _is_marker_header(header):
+            raise ValueError(f"{path}: not a marker CSV; expected a header of "
+                             f"<marker>_X,<marker>_Y,<marker>_Z triplets")
+        rows = []
+        for row in reader:
+            if not any(v.strip() for v in row):
+                continue
+            if len(row) != len(header):
+                raise ValueError(f"{path}: line {reader.line_num} has {len(row)} fields, expected {len(header)}")
+            try:
+                rows.append([float(v) if v.strip() else math.nan for v in row])
+            except ValueError:
+                raise ValueError(f"{path}: line {reader.line_num} has a non-numeric field") from None
+    names = [h[:-2] for h in header[::3]]
+    points = np.array(rows, dtype=np.float64).reshape(len(rows), len(names), 3)
+    return MarkerTrajectories(names, points, frame_rate=frame_rate, source=str(path))

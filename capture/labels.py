@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import write_csv
+from .files import write_csv
 
 __all__ = ["LABEL_COLUMNS", "read_labels", "write_labels"]
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from .cameras import CameraRig
 from .correspond import match_frame
-from .io import MarkerTrajectories
+from .files import MarkerTrajectories
 from .labels import read_labels
 from .tracks import link_tracks
 from .triangulate import triangulate

@@ -41,15 +41,9 @@ from pathlib import Path
 import numpy as np
 
 from .errors import VideoError
-from .io import load_manifest_file, write_json, write_toml
+from .files import load_manifest_file, write_json, write_toml
 from .sync import SYNC_LOG_NAME, CommandLog
-from .video import (
-    VIDEO_SUFFIXES,
-    TimingReport,
-    VideoSource,
-    check_timing,
-    gopro_recordings,
-)
+from .video import VIDEO_SUFFIXES, TimingReport, VideoSource, check_timing, gopro_recordings
 
 log = logging.getLogger(__name__)
 

@@ -24,10 +24,6 @@ import os
 import select
 import threading
 import time
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from typing_extensions import Self
 
 log = logging.getLogger(__name__)
 
@@ -212,7 +208,7 @@ class PtyGenlock:
 
     close = unplug
 
-    def __enter__(self) -> Self:
+    def __enter__(self) -> PtyGenlock:
         return self.start()
 
     def __exit__(self, *exc) -> None:

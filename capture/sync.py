@@ -33,7 +33,6 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import serial
 
@@ -44,10 +43,7 @@ except ImportError:  # pragma: no cover - Windows
         pass
 
 from .errors import NoReplyError, PortDisconnectedError, PortNotFoundError, SyncError
-from .io import write_json
-
-if TYPE_CHECKING:
-    from typing_extensions import Self
+from .files import write_json
 
 log = logging.getLogger(__name__)
 
@@ -202,7 +198,7 @@ class GenlockDongle:
                 pass
             self.serial = None
 
-    def __enter__(self) -> Self:
+    def __enter__(self) -> GenlockDongle:
         return self.open()
 
     def __exit__(self, *exc) -> None:

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from .cameras import Camera, CameraRig
-from .io import write_toml
+from .files import write_toml
 
 __all__ = ["flapping_markers", "look_at", "merged_pairs", "render_board", "render_frame", "ring_rig",
            "write_board_session", "write_session"]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from kinematics.markers import read_marker_csv
+from capture.files import read_markers_csv
 from kinematics.skeletons import bat_wing
 from kinematics.trial import fit_trial
 from torch_gpdm import GPDM
@@ -24,7 +24,7 @@ def main() -> None:
     if not path.is_file():
         sys.exit(f"marker data not found: {path}")
     quick = bool(os.environ.get("CI"))
-    trajectory = read_marker_csv(path).frames(0, 120 if quick else None)
+    trajectory = read_markers_csv(path).rows(0, 120 if quick else None)
     result = fit_trial(bat_wing("R"), trajectory)  # median lengths, then twists and offsets on the whole trial
     report = result.report()
     print(f"{report['frames']} frames, {len(report['markers_used'])} markers: median residual "

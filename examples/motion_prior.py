@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 
 from torch_gpdm import GPDM
-from torch_gpdm.synthetic import synthetic_bat_flight
+from torch_gpdm.datasets.synthetic import synthetic_bat_flight
 
 
 def main() -> None:

@@ -14,7 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from torch_gpdm.app.pipeline import PipelineOptions, run_pipeline
+from torch_gpdm.app.pipeline.stages import PipelineOptions, run_pipeline
 
 TRIAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "bat_brown_aeml_kinematics" / \
     "BatData_Riskin_Cynopterus_01.csv"

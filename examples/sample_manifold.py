@@ -12,9 +12,9 @@ from pathlib import Path
 
 import torch
 
-from torch_gpdm.compare import compare_latent_dims
+from torch_gpdm.datasets.synthetic import synthetic_bat_flight
 from torch_gpdm.plotting import plot_trajectory_samples
-from torch_gpdm.synthetic import synthetic_bat_flight
+from torch_gpdm.sampling.compare import compare_latent_dims
 
 
 def main() -> None:

@@ -18,9 +18,11 @@ from pathlib import Path
 
 import torch
 
-from kinematics import MarkerTrajectory, bat_wing, fit_trial, read_marker_csv
+from capture.files import read_markers_csv
+from kinematics import bat_wing, fit_trial
 from torch_gpdm import GPDM
-from torch_gpdm.app.tracking import TrackerSettings, load_prior, track
+from torch_gpdm.app.measurement import load_prior, track_markers
+from torch_gpdm.tracking import TrackerSettings
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bat_brown_aeml_kinematics"
 
@@ -29,13 +31,13 @@ def fitted_wing(number: int, frames: int | None):
     path = DATA / f"BatData_Riskin_Cynopterus_{number:02d}.csv"
     if not path.is_file():
         sys.exit(f"marker data not found: {path}")
-    full = read_marker_csv(path).frames(0, frames)
+    full = read_markers_csv(path).rows(0, frames)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         fit = fit_trial(bat_wing("R"), full, smoothness=1.0)
     step = 8
-    markers = MarkerTrajectory(full.names, full.positions[::step], full.frame_index[::step], full.source)
-    return fit, fit.fit.angles.detach()[::step], torch.as_tensor(markers.select(fit.fit.marker_names).positions)
+    markers = full.rows(step=step)
+    return fit, fit.fit.angles.detach()[::step], torch.as_tensor(markers.select(fit.fit.marker_names).points)
 
 
 def main() -> None:
@@ -56,7 +58,7 @@ def main() -> None:
     settings = TrackerSettings(marker_noise=0.3, base_acceleration=0.3, gate_probability=1.0)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
-        result = track(markers, prior, test_fit.tree, test_fit.fit.point_names, settings=settings)
+        result = track_markers(markers, prior, test_fit.tree, test_fit.fit.point_names, settings=settings)
     for warning in caught:
         print("warning:", warning.message)
     error = (result.predicted[1:] - markers[1:]).norm(dim=-1)
@@ -76,8 +78,8 @@ def main() -> None:
     for velocity_labels in (False, True):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            unlabeled = track(points[first:], prior, test_fit.tree, test_fit.fit.point_names, unlabeled=True,
-                              settings=TrackerSettings(marker_noise=0.3, base_acceleration=0.3,
+            unlabeled = track_markers(points[first:], prior, test_fit.tree, test_fit.fit.point_names, unlabeled=True,
+                                      settings=TrackerSettings(marker_noise=0.3, base_acceleration=0.3,
                                                        velocity_labels=velocity_labels))
         point_of = torch.as_tensor(unlabeled.extras["point_of"])
         given = point_of >= 0

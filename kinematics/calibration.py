@@ -17,8 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from capture.files import MarkerTrajectories
+
 from .dh import KinematicTree
-from .markers import MarkerTrajectory
 
 __all__ = ["SegmentLength", "calibrate_lengths", "segment_lengths"]
 
@@ -40,7 +41,8 @@ class SegmentLength:
     default: float
 
 
-def segment_lengths(tree: KinematicTree, markers: MarkerTrajectory, points: Mapping[str, str]) -> dict[str, SegmentLength]:
+def segment_lengths(tree: KinematicTree, markers: MarkerTrajectories,
+                    points: Mapping[str, str]) -> dict[str, SegmentLength]:
     """Median length of every segment of ``tree`` (see the module docstring).
 
     Args:
@@ -54,8 +56,8 @@ def segment_lengths(tree: KinematicTree, markers: MarkerTrajectory, points: Mapp
         names = [points.get(p) for p in seg.between]
         if None in names or any(n not in markers.names for n in names):
             continue
-        pa = markers.positions[:, markers.names.index(names[0])]
-        pb = markers.positions[:, markers.names.index(names[1])]
+        pa = markers.points[:, markers.names.index(names[0])]
+        pb = markers.points[:, markers.names.index(names[1])]
         dist = np.linalg.norm(pa - pb, axis=1)
         dist = dist[np.isfinite(dist)]
         if dist.size >= MIN_FRAMES:
@@ -72,7 +74,7 @@ def segment_lengths(tree: KinematicTree, markers: MarkerTrajectory, points: Mapp
     return results
 
 
-def calibrate_lengths(tree: KinematicTree, markers: MarkerTrajectory, points: Mapping[str, str],
+def calibrate_lengths(tree: KinematicTree, markers: MarkerTrajectories, points: Mapping[str, str],
                       *, segments: Sequence[str] | None = None) -> tuple[KinematicTree, dict[str, SegmentLength]]:
     """A copy of ``tree`` with its segment lengths set from ``markers`` (the given segments, or
     all), and the per-segment calibration record.

@@ -39,7 +39,7 @@ ROW_PARAMETERS = ("theta", "d", "a", "alpha")
 _MAX_LISTED = 12
 
 
-def _listing(names: Sequence[str]) -> str:
+def listing(names: Sequence[str]) -> str:
     names = list(names)
     shown = ", ".join(names[:_MAX_LISTED])
     return shown + (f", ... ({len(names)} in all)" if len(names) > _MAX_LISTED else "")
@@ -148,7 +148,7 @@ class Link:
                 raise ValueError(f"link {self.name!r}: point {pname!r} needs a 3-vector offset")
             if frame not in rows:
                 raise ValueError(f"link {self.name!r}: point {pname!r} names frame {frame!r}, which is "
-                                 f"not one of the link's rows ({_listing(rows)})")
+                                 f"not one of the link's rows ({listing(rows)})")
             points[str(pname)] = {"offset": offset, "frame": frame}
         self.points = points
 
@@ -185,7 +185,7 @@ def _topological(links: list[Link]) -> list[Link]:
     for link in links:
         if link.parent is not None and link.parent not in by_name:
             raise ValueError(f"link {link.name!r} names parent {link.parent!r}, which is not a link "
-                             f"(links: {_listing(by_name)})")
+                             f"(links: {listing(by_name)})")
     order, state = [], {}  # state: 1 visiting, 2 done
     for start in links:
         path = []
@@ -375,29 +375,29 @@ class KinematicTree(nn.Module):
         try:
             return self.joint_names.index(name)
         except ValueError:
-            raise ValueError(f"{self.name}: no joint named {name!r} (joints: {_listing(self.joint_names)})") from None
+            raise ValueError(f"{self.name}: no joint named {name!r} (joints: {listing(self.joint_names)})") from None
 
     def frame_index(self, name: str) -> int:
         try:
             return self.frame_names.index(name)
         except ValueError:
-            raise ValueError(f"{self.name}: no frame named {name!r} (frames: {_listing(self.frame_names)})") from None
+            raise ValueError(f"{self.name}: no frame named {name!r} (frames: {listing(self.frame_names)})") from None
 
     def point_index(self, name: str) -> int:
         try:
             return self.point_names.index(name)
         except ValueError:
-            raise ValueError(f"{self.name}: no point named {name!r} (points: {_listing(self.point_names)})") from None
+            raise ValueError(f"{self.name}: no point named {name!r} (points: {listing(self.point_names)})") from None
 
     def joint_vector(self, values: Mapping[str, object], *, default: float | None = None) -> torch.Tensor:
         """``{joint name: value or (...) tensor}`` -> ``q (..., J)``; every joint must be given
         unless ``default`` is set; unknown names are a ``ValueError`` naming them."""
         unknown = [k for k in values if k not in self.joint_names]
         if unknown:
-            raise ValueError(f"{self.name}: unknown joint(s) {_listing(unknown)} (joints: {_listing(self.joint_names)})")
+            raise ValueError(f"{self.name}: unknown joint(s) {listing(unknown)} (joints: {listing(self.joint_names)})")
         missing = [jn for jn in self.joint_names if jn not in values]
         if missing and default is None:
-            raise ValueError(f"{self.name}: no value for joint(s) {_listing(missing)}")
+            raise ValueError(f"{self.name}: no value for joint(s) {listing(missing)}")
         cols = [torch.as_tensor(values.get(jn, default), dtype=self.theta.dtype) for jn in self.joint_names]
         cols = torch.broadcast_tensors(*cols)
         return torch.stack(cols, dim=-1)
@@ -411,7 +411,7 @@ class KinematicTree(nn.Module):
         if q.ndim == 0 or q.shape[-1] != self.n_joints:
             got = "a scalar" if q.ndim == 0 else f"{q.shape[-1]} values (shape {tuple(q.shape)})"
             raise ValueError(f"{self.name}: a joint vector needs {self.n_joints} values "
-                             f"({_listing(self.joint_names)}), got {got}")
+                             f"({listing(self.joint_names)}), got {got}")
         return q
 
     def clamp(self, q: torch.Tensor) -> torch.Tensor:

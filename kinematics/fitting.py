@@ -30,9 +30,9 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torch_gpdm.files import write_csv
+from capture.files import write_csv
 
-from .dh import KinematicTree, _listing
+from .dh import KinematicTree, listing
 
 __all__ = ["JointFit", "fit_joint_angles", "solve_frames"]
 
@@ -272,7 +272,7 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
         raise ValueError(f"{M} markers but {len(points)} point names")
     unknown = [p for p in points if p not in tree.point_names]
     if unknown:
-        raise ValueError(f"{tree.name}: unknown point(s) {_listing(unknown)} (points: {_listing(tree.point_names)})")
+        raise ValueError(f"{tree.name}: unknown point(s) {listing(unknown)} (points: {listing(tree.point_names)})")
     if torch.isinf(markers).any():
         raise ValueError("markers hold inf; mark missing values with NaN")
     if block < 1 or iterations < 1:

@@ -8,6 +8,8 @@ The roll-pitch-yaw convention is URDF's: ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` 
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 __all__ = [
@@ -161,3 +163,12 @@ def transform_points(transform: torch.Tensor, points: torch.Tensor) -> torch.Ten
     r = transform[..., :3, :3]
     t = transform[..., :3, 3]
     return points @ r.transpose(-1, -2) + t.unsqueeze(-2)
+
+
+def angle_scale(unit: str, source: str) -> float:
+    """Radians per ``unit`` (``"deg"`` or ``"rad"``); ``ValueError`` naming ``source`` otherwise."""
+    if unit in ("deg", "degree", "degrees"):
+        return math.pi / 180.0
+    if unit in ("rad", "radian", "radians"):
+        return 1.0
+    raise ValueError(f"{source}: angle_unit must be 'deg' or 'rad', got {unit!r}")

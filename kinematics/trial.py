@@ -15,15 +15,12 @@ from dataclasses import dataclass
 
 import torch
 
-from .calibration import (
-    SegmentLength,
-    calibrate_lengths,
-    refine_constants,
-    wing_constants,
-)
+from capture.files import MarkerTrajectories
+
+from .calibration import SegmentLength, calibrate_lengths, refine_constants, wing_constants
 from .dh import KinematicTree
 from .fitting import JointFit, fit_joint_angles
-from .markers import MarkerTrajectory, resolve_markers
+from .markers import resolve_markers
 
 __all__ = ["CALIBRATIONS", "TrialFit", "fit_trial"]
 
@@ -59,7 +56,7 @@ class TrialFit:
         return out
 
 
-def fit_trial(tree: KinematicTree, trajectory: MarkerTrajectory, *, markers: Sequence[str] | None = None,
+def fit_trial(tree: KinematicTree, trajectory: MarkerTrajectories, *, markers: Sequence[str] | None = None,
               mapping: Mapping[str, str] | None = None, calibration: str = "constants", smoothness: float = 0.0,
               progress: bool = False, **fit_options) -> TrialFit:
     """Fit ``tree`` to a recording (see the module docstring).
@@ -83,8 +80,8 @@ def fit_trial(tree: KinematicTree, trajectory: MarkerTrajectory, *, markers: Seq
         tree = tree.copy()
     else:
         tree, lengths = calibrate_lengths(tree, chosen, point_marker)
-    positions = torch.as_tensor(chosen.positions, dtype=tree.theta.dtype, device=tree.theta.device)
-    options = {"marker_names": names, "frame_index": chosen.frame_index, "progress": progress, **fit_options}
+    positions = torch.as_tensor(chosen.points, dtype=tree.theta.dtype, device=tree.theta.device)
+    options = {"marker_names": names, "frame_index": chosen.frames, "progress": progress, **fit_options}
     history: list[float] = []
     first = fit_joint_angles(tree, positions, points, smoothness=smoothness, **options)
     fit = first

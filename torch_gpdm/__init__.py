@@ -1,28 +1,45 @@
 """torch_gpdm: Gaussian Process Dynamical Models in PyTorch.
 
-Trains on any ``(T, D)`` sequences; knows nothing of cameras or skeletons.
+Trains on any ``(T, D)`` sequences; its core knows nothing of cameras or skeletons
+(ARCHITECTURE.md). The building blocks (``kernels``, ``gram``, ``dynamics``, ``linalg``,
+``constraints``, ``errors``, ``files``), the model (``model``, with ``fit``, ``predict`` and the
+``checkpoint`` format), ``datasets``, the generic samplers (``mcmc``), the GPDM's sampling
+(``sampling``), the motion prior for tracking (``tracking``) and ``plotting``; ``app`` ties the
+packages together (skeleton and camera measurement models, pipeline, command line).
 """
 
-from .errors import (
-    CheckpointError,
-    GPDMNumericalError,
-    JitterWarning,
-    NotPositiveDefiniteError,
-)
-from .hmc import HMC, run_hmc  # noqa: F401 - public API
+from .dynamics import resolve_balance
+from .errors import CheckpointError, GPDMNumericalError, JitterWarning, NotPositiveDefiniteError
 from .kernels import LinearKernel, LinearRBFKernel, RBFKernel
-from .model import GPDM, resolve_balance
-from .sampling import TrajectoryTarget, sample_trajectories  # noqa: F401 - public API
+from .mcmc import HMC, run_hmc
+from .model import GPDM
+from .predict import MotionPrior, ObservationMap, mean_trajectory, project, simulate
+from .sampling import TrajectoryTarget, sample_trajectories
+from .training import FitHistory, FitResult, fit
+
+__version__ = "0.1.0"
 
 __all__ = [
     "GPDM",
+    "HMC",
     "CheckpointError",
+    "FitHistory",
+    "FitResult",
     "GPDMNumericalError",
     "JitterWarning",
     "LinearKernel",
     "LinearRBFKernel",
+    "MotionPrior",
     "NotPositiveDefiniteError",
+    "ObservationMap",
     "RBFKernel",
+    "TrajectoryTarget",
+    "__version__",
+    "fit",
+    "mean_trajectory",
+    "project",
     "resolve_balance",
+    "run_hmc",
+    "sample_trajectories",
+    "simulate",
 ]
-__version__ = "0.1.0"

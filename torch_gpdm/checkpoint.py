@@ -1,4 +1,7 @@
-"""Checkpoints: ``state_dict`` + the config that rebuilds the model + a format version.
+"""The checkpoint format: ``state_dict`` + the config that rebuilds the model + a format version.
+
+This module knows the file, not the model: :meth:`GPDM.save <torch_gpdm.model.GPDM.save>` and
+:meth:`GPDM.load <torch_gpdm.model.GPDM.load>` give it plain config and state dicts.
 
 Files are written atomically (a temporary file in the same folder, then ``os.replace``)
 and read with ``torch.load(weights_only=True)``, so loading never runs pickled code.
@@ -6,14 +9,12 @@ and read with ``torch.load(weights_only=True)``, so loading never runs pickled c
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import torch
 
 from .errors import CheckpointError
 from .files import atomic_write
-from .model import GPDM
 
 FORMAT = "torch-gpdm/gpdm"
 VERSION = 1
@@ -21,26 +22,14 @@ VERSION = 1
 MIGRATIONS: dict = {}
 
 
-def model_config(model: GPDM) -> dict:
-    return {
-        "latent_dim": model.latent_dim,
-        "order": model.spec.order,
-        "output": model.spec.output,
-        "inputs": model.spec.inputs,
-        "kernel": model.kernel_name,
-        "lengths": model.lengths.tolist(),
-        "channels": model.channels,
-        "dtype": str(model.X.dtype).removeprefix("torch."),
-    }
-
-
-def save(model: GPDM, path, *, metadata: dict | None = None) -> Path:
-    """Write ``model`` to ``path`` (atomically). ``metadata``: plain JSON-like extras."""
+def write(path, config: dict, state: dict, *, metadata: dict | None = None) -> Path:
+    """Write a checkpoint of ``config`` (plain values) and ``state`` (name -> tensor) to ``path``,
+    atomically. ``metadata``: plain JSON-like extras."""
     payload = {
         "format": FORMAT,
         "version": VERSION,
-        "config": model_config(model),
-        "state": {name: tensor.detach().cpu() for name, tensor in model.state_dict().items()},
+        "config": dict(config),
+        "state": {name: tensor.detach().cpu() for name, tensor in state.items()},
         "metadata": dict(metadata or {}),
     }
     path = Path(path)
@@ -48,7 +37,10 @@ def save(model: GPDM, path, *, metadata: dict | None = None) -> Path:
     return path
 
 
-def _read(path: Path) -> dict:
+def read(path) -> dict:
+    """The checkpoint at ``path`` as ``{"config", "state", "metadata", ...}``, migrated to the current
+    version; :class:`CheckpointError` for a file that is not one."""
+    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
@@ -69,38 +61,3 @@ def _read(path: Path) -> dict:
         if key not in payload:
             raise CheckpointError(f"{path} is missing its {key!r} section")
     return payload
-
-
-def _rebuild(config: dict, state: dict) -> GPDM:
-    Y, X = state["Y"], state["X"]
-    if X.ndim != 2 or X.shape[1] != config["latent_dim"]:
-        raise ValueError(f"stored latents have shape {tuple(X.shape)} but the config says q={config['latent_dim']}")
-    with warnings.catch_warnings():
-        # Warnings about the data (constant columns) were given when the model was first built.
-        warnings.simplefilter("ignore", UserWarning)
-        model = GPDM(
-            list(torch.split(Y, list(config["lengths"]))),
-            order=config["order"],
-            output=config["output"],
-            kernel=config["kernel"],
-            inputs=config["inputs"],
-            X=X,
-            center=False,
-            mean=state["mean"].to(torch.float64).numpy(),
-            channels=config["channels"],
-            dtype=getattr(torch, config["dtype"]),
-        )
-    model.load_state_dict(state, strict=True)
-    return model
-
-
-def load(path, *, map_location=None) -> GPDM:
-    """Rebuild a model saved by :func:`save`; parameters and buffers are restored bit for bit."""
-    path = Path(path)
-    payload = _read(path)
-    try:
-        model = _rebuild(payload["config"], payload["state"])
-    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as error:
-        raise CheckpointError(f"{path}: checkpoint contents do not rebuild a GPDM ({error})") from error
-    model.metadata = dict(payload.get("metadata", {}))
-    return model.to(map_location) if map_location is not None else model

@@ -12,8 +12,10 @@ Nothing crosses from one sequence into the next.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 ORDERS = (1, 2)
@@ -105,3 +107,17 @@ class DynamicsIndex:
         current = latents[self.current]
         outputs = current - previous if spec.output == "velocity" else current
         return inputs, outputs
+
+
+def resolve_balance(balance, data_dim: int, latent_dim: int) -> float:
+    """``lambda`` from ``1.0``, ``"auto"`` (B-GPDM: ``D / q``) or any positive float."""
+    if isinstance(balance, str):
+        if balance.lower() != "auto":
+            raise ValueError(f"balance must be a positive number or 'auto', got {balance!r}")
+        return data_dim / latent_dim
+    if isinstance(balance, bool) or not isinstance(balance, (int, float, np.floating, np.integer)):
+        raise ValueError(f"balance must be a positive number or 'auto', got {balance!r}")
+    value = float(balance)
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"balance must be a positive finite number, got {balance!r}")
+    return value

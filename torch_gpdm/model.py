@@ -14,40 +14,24 @@ import numpy as np
 import torch
 from torch import nn
 
+from . import checkpoint, predict
 from .constraints import to_log
 from .dynamics import (
     WANG_INPUT_CODES,
     WANG_OUTPUT_CODES,
     DynamicsIndex,
     DynamicsSpec,
+    resolve_balance,
     segment_starts,
 )
-from .kernels import (
-    WANG_KERNEL_CODES,
-    Kernel,
-    RBFKernel,
-    dynamics_kernel,
-    dynamics_kernel_name,
-)
+from .errors import CheckpointError
+from .kernels import WANG_KERNEL_CODES, Kernel, RBFKernel, dynamics_kernel, dynamics_kernel_name
 from .linalg import safe_cholesky
+from .training import fit as fit_model
 
 #: kappa^2, the variance of the prior on each weight w_d
 W_PRIOR_VARIANCE = 1e6
 LOG_2PI = math.log(2.0 * math.pi)
-
-
-def resolve_balance(balance, data_dim: int, latent_dim: int) -> float:
-    """``lambda`` from ``1.0``, ``"auto"`` (B-GPDM: ``D / q``) or any positive float."""
-    if isinstance(balance, str):
-        if balance.lower() != "auto":
-            raise ValueError(f"balance must be a positive number or 'auto', got {balance!r}")
-        return data_dim / latent_dim
-    if isinstance(balance, bool) or not isinstance(balance, (int, float, np.floating, np.integer)):
-        raise ValueError(f"balance must be a positive number or 'auto', got {balance!r}")
-    value = float(balance)
-    if not math.isfinite(value) or value <= 0:
-        raise ValueError(f"balance must be a positive finite number, got {balance!r}")
-    return value
 
 
 def _as_sequences(data, dtype, device) -> tuple[list[torch.Tensor], torch.dtype, torch.device]:
@@ -277,48 +261,77 @@ class GPDM(nn.Module):
 
     # ------------------------------------------------ training, prediction, reuse
     def fit(self, **options):
-        """Fit in place; returns ``FitResult(model, history)``. See :func:`torch_gpdm.fit.fit`."""
-        from .fit import fit
-
-        return fit(self, **options)
+        """Fit in place; returns ``FitResult(model, history)``. See :func:`torch_gpdm.training.fit`."""
+        return fit_model(self, **options)
 
     def motion_prior(self):
         """A :class:`~torch_gpdm.predict.MotionPrior` (batched one-step predictive) of this model."""
-        from .predict import MotionPrior
-
-        return MotionPrior(self)
+        return predict.MotionPrior(self)
 
     def mean_trajectory(self, steps: int, start=None) -> torch.Tensor:
         """Mean prediction of ``steps`` new latent states ``(steps, q)``; default start: the end of
         the training data."""
-        from .predict import mean_trajectory
-
-        return mean_trajectory(self, steps, start=start)
+        return predict.mean_trajectory(self, steps, start=start)
 
     def simulate(self, steps: int, *, start=None, samples: int | None = 1, generator=None) -> torch.Tensor:
         """Stochastic latent trajectories ``(samples, steps, q)``; see :func:`torch_gpdm.predict.simulate`."""
-        from .predict import simulate
-
-        return simulate(self, steps, start=start, samples=samples, generator=generator)
+        return predict.simulate(self, steps, start=start, samples=samples, generator=generator)
 
     def project(self, latents, *, with_variance: bool = True):
         """Observation mean and variance ``(..., D)`` in the data's units at ``latents (..., q)``."""
-        from .predict import project
+        return predict.project(self, latents, with_variance=with_variance)
 
-        return project(self, latents, with_variance=with_variance)
+    def config(self) -> dict:
+        """The plain values that, with the ``state_dict``, rebuild this model (a checkpoint's config)."""
+        return {
+            "latent_dim": self.latent_dim,
+            "order": self.spec.order,
+            "output": self.spec.output,
+            "inputs": self.spec.inputs,
+            "kernel": self.kernel_name,
+            "lengths": self.lengths.tolist(),
+            "channels": self.channels,
+            "dtype": str(self.X.dtype).removeprefix("torch."),
+        }
 
     def save(self, path, *, metadata: dict | None = None):
         """Write a versioned checkpoint atomically; see :mod:`torch_gpdm.checkpoint`."""
-        from .checkpoint import save
-
-        return save(self, path, metadata=metadata)
+        return checkpoint.write(path, self.config(), self.state_dict(), metadata=metadata)
 
     @classmethod
     def load(cls, path, *, map_location=None) -> GPDM:
-        """Read a checkpoint written by :meth:`save` (no arbitrary unpickling)."""
-        from .checkpoint import load
+        """Rebuild a model saved by :meth:`save` (no arbitrary unpickling); parameters and buffers
+        are restored bit for bit."""
+        payload = checkpoint.read(path)
+        try:
+            model = cls._rebuild(payload["config"], payload["state"])
+        except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as error:
+            raise CheckpointError(f"{path}: checkpoint contents do not rebuild a GPDM ({error})") from error
+        model.metadata = dict(payload.get("metadata", {}))
+        return model.to(map_location) if map_location is not None else model
 
-        return load(path, map_location=map_location)
+    @classmethod
+    def _rebuild(cls, config: dict, state: dict) -> GPDM:
+        Y, X = state["Y"], state["X"]
+        if X.ndim != 2 or X.shape[1] != config["latent_dim"]:
+            raise ValueError(f"stored latents have shape {tuple(X.shape)} but the config says q={config['latent_dim']}")
+        with warnings.catch_warnings():
+            # Warnings about the data (constant columns) were given when the model was first built.
+            warnings.simplefilter("ignore", UserWarning)
+            model = cls(
+                list(torch.split(Y, list(config["lengths"]))),
+                order=config["order"],
+                output=config["output"],
+                kernel=config["kernel"],
+                inputs=config["inputs"],
+                X=X,
+                center=False,
+                mean=state["mean"].to(torch.float64).numpy(),
+                channels=config["channels"],
+                dtype=getattr(torch, config["dtype"]),
+            )
+        model.load_state_dict(state, strict=True)
+        return model
 
     # ---------------------------------------------------- the original's arrays
     @property

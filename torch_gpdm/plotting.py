@@ -60,7 +60,7 @@ def _sequence_slices(model) -> list[slice]:
     return [slice(start, start + n) for start, n in zip(model.segments, lengths)]
 
 
-def _new_figure(width: float, height: float) -> Figure:
+def new_figure(width: float, height: float) -> Figure:
     figure = Figure(figsize=(width, height), dpi=100, layout="constrained")
     FigureCanvasAgg(figure)
     return figure
@@ -93,7 +93,7 @@ def _legend(owner, axes, order=None, **options):
     return legend
 
 
-def _finish(figure: Figure, path) -> Figure:
+def finish_figure(figure: Figure, path) -> Figure:
     if path is not None:
         _save(figure, path)
     return figure
@@ -149,12 +149,12 @@ def plot_latent_space(
     title = title if title is not None else f"GPDM latent space (q = {q})"
 
     if q == 1:
-        figure = _new_figure(8.0, 4.0)
+        figure = new_figure(8.0, 4.0)
         axes = figure.add_subplot()
         _latent_against_time(axes, latents, slices, mean, draws)
         _legend(axes, axes, LATENT_LEGEND, loc="best")
     elif q <= 3:
-        figure = _new_figure(7.0, 6.0)
+        figure = new_figure(7.0, 6.0)
         axes = figure.add_subplot(projection="3d" if q == 3 else None)
         _latent_panel(axes, latents, slices, mean, draws, tuple(range(q)), arrow_every)
         _legend(axes, axes, LATENT_LEGEND, loc="best")
@@ -162,13 +162,13 @@ def plot_latent_space(
         pairs = list(itertools.combinations(range(q), 2))[:MAX_PAIR_PANELS]
         n_cols = min(3, len(pairs))
         n_rows = math.ceil(len(pairs) / n_cols)
-        figure = _new_figure(4.2 * n_cols, 3.8 * n_rows + 0.5)
+        figure = new_figure(4.2 * n_cols, 3.8 * n_rows + 0.5)
         for i, pair in enumerate(pairs):
             axes = figure.add_subplot(n_rows, n_cols, i + 1)
             _latent_panel(axes, latents, slices, mean, draws, pair, arrow_every)
         _legend(figure, figure.axes[0], LATENT_LEGEND, loc="outside lower center", ncols=3)
     figure.suptitle(title)
-    return _finish(figure, path)
+    return finish_figure(figure, path)
 
 
 def _latent_panel(axes, latents, slices, mean, draws, dims: tuple[int, ...], arrow_every: int) -> None:
@@ -301,7 +301,7 @@ def plot_joint_angles(model, *, extrapolated=None, channels=None, max_channels: 
 
     n_cols = 1 if len(chosen) <= 3 else 2
     n_rows = math.ceil(len(chosen) / n_cols)
-    figure = _new_figure(7.0 * n_cols, 2.3 * n_rows + 0.9)
+    figure = new_figure(7.0 * n_cols, 2.3 * n_rows + 0.9)
     panels = figure.subplots(n_rows, n_cols, sharex=True, squeeze=False)
     for k, (axes, column) in enumerate(zip(panels.flat, chosen)):
         first = k == 0
@@ -338,7 +338,7 @@ def plot_joint_angles(model, *, extrapolated=None, channels=None, max_channels: 
         panels[-2, -1].set_xlabel("frame")
     _legend(figure, panels.flat[0], JOINT_LEGEND, loc="outside lower center", ncols=5)
     figure.suptitle("GPDM reconstruction" + (" and extrapolation" if future is not None else ""))
-    return _finish(figure, path)
+    return finish_figure(figure, path)
 
 
 # --------------------------------------------------------------------- loss
@@ -346,7 +346,7 @@ def plot_loss(history, path=None) -> Figure:
     """The objective (negative log posterior) after each round of a fit.
 
     Args:
-        history: a :class:`~torch_gpdm.fit.FitHistory` (anything with ``.objective``, a list of
+        history: a :class:`~torch_gpdm.training.FitHistory` (anything with ``.objective``, a list of
             floats with the start value first), a ``FitResult``, or the list itself.
         path: if given, also write the figure there (atomically).
 
@@ -362,7 +362,7 @@ def plot_loss(history, path=None) -> Figure:
         raise ValueError(f"history.objective must be a list of floats, got {type(values).__name__}") from error
     if values.ndim != 1 or values.size == 0:
         raise ValueError(f"history.objective must be a non-empty 1-D list of floats, got shape {values.shape}")
-    figure = _new_figure(6.5, 4.0)
+    figure = new_figure(6.5, 4.0)
     axes = figure.add_subplot()
     axes.plot(np.arange(values.size), values, "-o", color=TRAINING_COLOR, ms=3.5, gid="objective")
     axes.set_xlabel("round (0 = start)")
@@ -374,7 +374,7 @@ def plot_loss(history, path=None) -> Figure:
     if finite.size:
         axes.set_title(f"objective {values[0]:.6g} → {values[-1]:.6g} in {values.size - 1} rounds",
                        fontsize="medium")
-    return _finish(figure, path)
+    return finish_figure(figure, path)
 
 
 def plot_trajectory_samples(model, samples, *, max_samples: int = 30, path=None, title: str | None = None) -> Figure:

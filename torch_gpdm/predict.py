@@ -9,11 +9,14 @@ the model changes.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 
 from .linalg import safe_cholesky
-from .model import GPDM
+
+if TYPE_CHECKING:  # annotations only: the model imports this module, not the reverse
+    from .model import GPDM
 
 LOG_2PI = math.log(2.0 * math.pi)
 #: size of one block of the (queries, training points) cross-kernel: about an L2 cache

@@ -1,4 +1,10 @@
-"""What ties the packages together: the command line (and, later, the pipeline and tracking).
+"""What ties the packages together (ARCHITECTURE.md, rule 4): the skeleton and camera measurement
+models for :mod:`torch_gpdm.tracking` (:mod:`.measurement`), the pipeline (:mod:`.pipeline`) and
+the command line (:mod:`.cli`, which uses the pipeline, never the reverse).
 
 Unlike the rest of ``torch_gpdm``, modules here may import ``kinematics`` and ``capture``.
 """
+
+from .measurement import CameraMeasurement, SkeletonMeasurement, load_prior, project_points, track_markers
+
+__all__ = ["CameraMeasurement", "SkeletonMeasurement", "load_prior", "project_points", "track_markers"]

@@ -1,4 +1,5 @@
-"""Motion data loaders: CMU AMC joint angles, AEML bat marker CSVs, plain CSV and numpy arrays.
+"""Motion data: loaders for CMU AMC joint angles, AEML bat marker CSVs, plain CSV and numpy arrays,
+and the built-in synthetic bat flight (:func:`synthetic_bat_flight`).
 
 Every loader returns a :class:`MotionData`: a list of NaN-free sequences ``(T_i, D)`` that share
 ``D`` named channels, with the original (0-based) frame number of every row. Missing values
@@ -19,6 +20,7 @@ from .amc import CMU_FRAME_RATE, load_amc, read_asf_dofs
 from .gaps import GAP_POLICIES
 from .motion import MotionData
 from .paths import existing_file
+from .synthetic import synthetic_bat_flight
 from .tables import is_marker_header, load_array, load_bat_csv, load_csv, read_table
 
 __all__ = [
@@ -34,6 +36,7 @@ __all__ = [
     "load_motion",
     "read_asf_dofs",
     "read_table",
+    "synthetic_bat_flight",
 ]
 
 _ARRAY_EXT = (".npy", ".npz")

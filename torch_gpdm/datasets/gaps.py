@@ -16,7 +16,7 @@ GAP_POLICIES = ("raise", "split", "interpolate")
 _MAX_LISTED = 8  # columns named in an error message before "... and N more"
 
 
-def _as_2d(y, source: str) -> np.ndarray:
+def as_2d(y, source: str) -> np.ndarray:
     try:
         y = np.array(y, dtype=np.float64)  # copy: callers' arrays are never modified
     except (TypeError, ValueError) as exc:
@@ -54,7 +54,7 @@ def _describe_missing(y: np.ndarray, channels: list[str]) -> str:
     return ", ".join(bad[:_MAX_LISTED]) + more
 
 
-def _apply_gaps(y, channels, gaps, max_gap, min_length, source):
+def apply_gaps(y, channels, gaps, max_gap, min_length, source):
     """Return ``(y_filled, [(start, stop), ...] of the runs kept, info)``."""
     if gaps not in GAP_POLICIES:
         raise ValueError(f"gaps must be one of {GAP_POLICIES}, got {gaps!r}")

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .gaps import _apply_gaps, _as_2d
+from .gaps import apply_gaps, as_2d
 
 
 @dataclass
@@ -105,7 +105,7 @@ class MotionData:
         ``frame_index`` (``(T,)`` int, default ``0..T-1``) is the original frame number of each
         row; runs are contiguous in row order. ``min_length`` only applies when the data is split.
         """
-        y = _as_2d(y, source)
+        y = as_2d(y, source)
         if channels is None:
             channels = [f"c{j}" for j in range(y.shape[1])]
         channels = [str(c) for c in channels]
@@ -120,7 +120,7 @@ class MotionData:
             raise ValueError(
                 f"{source}: frame_index has shape {frame_index.shape}, expected ({y.shape[0]},)"
             )
-        y, runs, info = _apply_gaps(y, channels, gaps, max_gap, min_length, source)
+        y, runs, info = apply_gaps(y, channels, gaps, max_gap, min_length, source)
         info["dropped_runs"] = [
             (int(frame_index[a]), int(frame_index[b - 1]) + 1) for a, b in info["dropped_runs"]
         ]

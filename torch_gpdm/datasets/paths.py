@@ -15,7 +15,7 @@ def existing_file(path) -> Path:
     return p
 
 
-def _frame_rows(frames, n: int, source: str) -> np.ndarray:
+def frame_rows(frames, n: int, source: str) -> np.ndarray:
     """0-based row numbers selected by ``frames`` (``None``, ``slice`` or ``(start, stop)``)."""
     if frames is None:
         return np.arange(n)

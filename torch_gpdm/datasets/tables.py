@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .motion import MotionData
-from .paths import _frame_rows, existing_file
+from .paths import existing_file, frame_rows
 
 _AXES = ("_X", "_Y", "_Z")
 
@@ -111,7 +111,7 @@ def load_csv(
             else:
                 idx.append(names.index(c))
         data, names = data[:, idx], [names[j] for j in idx]
-    rows = _frame_rows(frames, data.shape[0], str(path))
+    rows = frame_rows(frames, data.shape[0], str(path))
     return MotionData.from_array(
         data[rows], names, gaps=gaps, max_gap=max_gap, min_length=min_length,
         source=str(path), frame_rate=frame_rate, frame_index=rows,
@@ -163,7 +163,7 @@ def load_bat_csv(
     if len(set(markers)) != len(markers):
         raise ValueError(f"{path}: markers listed more than once: {markers}")
     cols = [3 * available.index(m) + k for m in markers for k in range(3)]
-    rows = _frame_rows(frames, data.shape[0], str(path))
+    rows = frame_rows(frames, data.shape[0], str(path))
     return MotionData.from_array(
         data[np.ix_(rows, cols)], [header[j] for j in cols], gaps=gaps, max_gap=max_gap,
         min_length=min_length, source=str(path), frame_rate=frame_rate, frame_index=rows,
@@ -210,7 +210,7 @@ def load_array(
         arr = loaded
     if arr.ndim != 2 or arr.size == 0:
         raise ValueError(f"{path}: expected a non-empty 2-D array (T, D), got shape {arr.shape}")
-    rows = _frame_rows(frames, arr.shape[0], str(path))
+    rows = frame_rows(frames, arr.shape[0], str(path))
     return MotionData.from_array(
         arr[rows], channels, gaps=gaps, max_gap=max_gap, min_length=min_length,
         source=str(path), frame_rate=frame_rate, frame_index=rows,

@@ -1,0 +1,114 @@
+"""The torch-gpdm command line: fit, simulate, demo, and clear errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from torch_gpdm import GPDM
+from torch_gpdm.app.cli.main import main
+
+
+def _cycle(frames: int = 80, dims: int = 6, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 6 * np.pi, frames)
+    latent = np.stack([np.cos(t), np.sin(t)], axis=1)
+    return np.tanh(latent @ rng.standard_normal((2, dims))) + 0.01 * rng.standard_normal((frames, dims)) + 5.0
+
+
+def test_fit_writes_checkpoint_and_report(tmp_path):
+    data = tmp_path / "walk.npy"
+    np.save(data, _cycle())
+    out, report = tmp_path / "model.pt", tmp_path / "fit.json"
+    code = main(["fit", str(data), "--latent-dim", "2", "--balance", "auto", "--rounds", "3",
+                 "--out", str(out), "--report", str(report)])
+    assert code == 0
+    fields = json.loads(report.read_text())
+    for key in ("final_objective", "iterations", "seconds", "frames", "dims"):
+        assert key in fields
+    assert fields["frames"] == 80 and fields["dims"] == 6 and fields["latent_dim"] == 2
+    assert fields["balance"] == pytest.approx(6 / 2)
+    model = GPDM.load(out)
+    # The report's objective is the reloaded model's objective at the balance used.
+    assert model.neg_log_posterior("auto").item() == pytest.approx(fields["final_objective"], rel=1e-12)
+    assert (model.spec.order, model.spec.output, model.kernel_name) == (2, "velocity", "linear+rbf")
+    assert model.metadata["source"] == str(data)
+
+
+def test_fit_first_order_position_rbf_from_csv(tmp_path):
+    data = tmp_path / "plain.csv"
+    values = _cycle(dims=4)
+    data.write_text("a,b,c,d\n" + "\n".join(",".join(f"{v:.6f}" for v in row) for row in values) + "\n")
+    out = tmp_path / "m.pt"
+    assert main(["fit", str(data), "--latent-dim", "2", "--order", "1", "--output", "position",
+                 "--kernel", "rbf", "--rounds", "2", "--out", str(out)]) == 0
+    model = GPDM.load(out)
+    assert model.wang_model_type == (2, 0, 1)
+    assert model.channels == ["a", "b", "c", "d"]
+
+
+def test_simulate_writes_data_units(tmp_path):
+    data = tmp_path / "walk.npy"
+    raw = _cycle()
+    np.save(data, raw)
+    out = tmp_path / "model.pt"
+    assert main(["fit", str(data), "--latent-dim", "2", "--rounds", "3", "--out", str(out)]) == 0
+    traj = tmp_path / "traj.csv"
+    assert main(["simulate", str(out), "--steps", "25", "--out", str(traj)]) == 0
+    rows = list(csv.DictReader(traj.open()))
+    assert len(rows) == 25
+    header = list(rows[0])
+    assert header[:3] == ["step", "x1", "x2"] and len(header) == 3 + 2 * 6
+    first_channel = [float(r[header[3]]) for r in rows]
+    # Simulated observations live in the data's units (around +5 here), not centred ones.
+    assert raw[:, 0].min() - 1 < np.mean(first_channel) < raw[:, 0].max() + 1
+    samples = tmp_path / "samples.csv"
+    assert main(["simulate", str(out), "--steps", "10", "--samples", "3", "--seed", "1", "--out", str(samples)]) == 0
+    rows = list(csv.DictReader(samples.open()))
+    assert len(rows) == 30 and {r["sample"] for r in rows} == {"0", "1", "2"}
+    sd_column = list(rows[0])[-1]
+    assert sd_column.endswith("_sd")
+    assert all(math.isfinite(float(r[sd_column])) and float(r[sd_column]) > 0 for r in rows)
+
+
+def test_errors_are_clear_and_leave_nothing(tmp_path, capsys):
+    out = tmp_path / "model.pt"
+    assert main(["fit", str(tmp_path / "missing.npy"), "--out", str(out)]) == 2
+    assert "missing.npy" in capsys.readouterr().err
+    bad = tmp_path / "nan.npy"
+    values = _cycle()
+    values[10, 2] = np.nan
+    np.save(bad, values)
+    assert main(["fit", str(bad), "--out", str(out)]) == 2
+    assert "NaN" in capsys.readouterr().err
+    assert main(["fit", str(bad), "--latent-dim", "9", "--gaps", "interpolate", "--out", str(out)]) == 2
+    assert "latent dimension" in capsys.readouterr().err
+    assert not out.exists() and list(tmp_path.iterdir()) == [bad]
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    assert main(["simulate", str(corrupt), "--out", str(tmp_path / "t.csv")]) == 2
+    assert "corrupt.pt" in capsys.readouterr().err
+
+
+def test_demo_runs_end_to_end(tmp_path, monkeypatch):
+    monkeypatch.setenv("CI", "1")
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--rounds", "3"]) == 0
+    for name in ("model.pt", "report.json", "simulated.csv", "fig2_latent_space.png",
+                 "fig3_joint_angles.png", "loss.png"):
+        assert (out / name).stat().st_size > 0, name
+    report = json.loads((out / "report.json").read_text())
+    assert report["final_objective"] < report["initial_objective"]
+    model = GPDM.load(out / "model.pt")
+    assert model.channels and model.n_frames == report["frames"]
+
+
+def test_console_script_entry_point():
+    result = subprocess.run([sys.executable, "-m", "torch_gpdm.app", "--version"], capture_output=True, text=True)
+    assert result.returncode == 0 and "torch-gpdm" in result.stdout

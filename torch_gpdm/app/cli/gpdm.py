@@ -1,0 +1,227 @@
+"""``torch-gpdm fit|simulate|demo``: a GPDM fitted to motion data, simulated past it, and the main
+job end to end on the built-in synthetic bat flight."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import time
+from pathlib import Path
+
+import torch
+
+from torch_gpdm import __version__
+from torch_gpdm.datasets import load_motion
+from torch_gpdm.files import write_csv, write_json
+from torch_gpdm.kernels import DYNAMICS_KERNELS
+from torch_gpdm.model import GPDM
+from torch_gpdm.training import SCHEDULES, fit
+
+from .arguments import frame_range
+
+log = logging.getLogger("torch_gpdm.cli.gpdm")
+
+def _balance(text: str):
+    return "auto" if text == "auto" else float(text)
+
+
+def _load_data(args) -> MotionData:  # noqa: F821 - documented type
+    options = {}
+    suffix = Path(args.data).suffix.lower()
+    if suffix == ".amc":
+        if args.asf:
+            options["asf"] = args.asf
+    else:
+        options["gaps"] = args.gaps
+        if args.frames is not None:
+            options["frames"] = args.frames
+        if args.markers:
+            options["markers"] = args.markers
+        if args.columns:
+            options["columns"] = args.columns
+    data = load_motion(args.data, **options)
+    if suffix == ".amc" and args.frames is not None:
+        start, stop = args.frames
+        data.sequences = [seq[start:stop] for seq in data.sequences]
+    if args.every > 1:
+        data.sequences = [seq[:: args.every] for seq in data.sequences]
+    return data
+
+
+def _fit_model(sequences, channels, args, *, progress: bool):
+    model = GPDM(
+        sequences,
+        latent_dim=args.latent_dim,
+        order=args.order,
+        output=args.output,
+        kernel=args.kernel,
+        channels=channels,
+    )
+    return fit(
+        model,
+        schedule=args.schedule,
+        balance=args.balance,
+        rounds=args.rounds,
+        iterations=args.iterations,
+        tol=args.tol,
+        progress=progress,
+    )
+
+
+def _report(model: GPDM, history, source: str, seconds: float) -> dict:
+    report = history.as_dict()
+    report.update(
+        {
+            "source": source,
+            "frames": model.n_frames,
+            "sequences": model.lengths.numel(),
+            "dims": model.data_dim,
+            "latent_dim": model.latent_dim,
+            "order": model.spec.order,
+            "output": model.spec.output,
+            "kernel": model.kernel_name,
+            "seconds": seconds,
+            "torch_gpdm_version": __version__,
+        }
+    )
+    return report
+
+
+def cmd_fit(args) -> int:
+    data = _load_data(args)
+    start = time.perf_counter()
+    model, history = _fit_model(data.sequences, data.channels, args, progress=args.progress)
+    seconds = time.perf_counter() - start
+    report = _report(model, history, str(args.data), seconds)
+    model.save(args.out, metadata={"source": str(args.data), "frame_rate": data.frame_rate, "fit": report})
+    if args.report:
+        write_json(args.report, report)
+    print(
+        f"fitted {model.n_frames} frames x {model.data_dim} dims -> q={model.latent_dim}: objective "
+        f"{history.final_objective:.6f} (balance {history.balance:g}) in {history.rounds} rounds, "
+        f"{seconds:.2f} s; wrote {args.out}"
+    )
+    return 0
+
+
+def _trajectory_rows(model: GPDM, latents: torch.Tensor, sample: int | None):
+    mean, variance = model.project(latents)
+    rows = []
+    for t in range(latents.shape[0]):
+        row = [t] + ([sample] if sample is not None else [])
+        row += latents[t].tolist() + mean[t].tolist() + variance[t].sqrt().tolist()
+        rows.append(row)
+    return rows
+
+
+def _channel_names(model: GPDM) -> list[str]:
+    return model.channels or [f"y{d + 1}" for d in range(model.data_dim)]
+
+
+def write_trajectory(path, model: GPDM, latents: torch.Tensor) -> Path:
+    """CSV of latent states ``(T, q)`` or samples ``(S, T, q)`` with their projections: columns
+    ``step[, sample], x1..xq, <channel>..., <channel>_sd...`` in the data's units."""
+    channels = _channel_names(model)
+    header = ["step"] + (["sample"] if latents.ndim == 3 else [])
+    header += [f"x{i + 1}" for i in range(model.latent_dim)] + channels + [f"{c}_sd" for c in channels]
+    if latents.ndim == 2:
+        rows = _trajectory_rows(model, latents, None)
+    else:
+        rows = [row for s in range(latents.shape[0]) for row in _trajectory_rows(model, latents[s], s)]
+    return write_csv(path, header, rows)
+
+
+def cmd_simulate(args) -> int:
+    model = GPDM.load(args.model)
+    if args.samples:
+        generator = torch.Generator(device=model.X.device).manual_seed(args.seed)
+        latents = model.simulate(args.steps, samples=args.samples, generator=generator)
+    else:
+        latents = model.mean_trajectory(args.steps)
+    write_trajectory(args.out, model, latents)
+    kind = f"{args.samples} sampled" if args.samples else "the mean"
+    print(f"simulated {args.steps} steps ({kind} trajectory) past the training data; wrote {args.out}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from torch_gpdm.datasets.synthetic import synthetic_bat_flight
+    from torch_gpdm.plotting import plot_joint_angles, plot_latent_space, plot_loss
+
+    quick = bool(os.environ.get("CI")) or args.quick
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = synthetic_bat_flight(n_frames=240 if quick else 400, seed=args.seed)
+    args.rounds = min(args.rounds, 15) if quick else args.rounds
+    start = time.perf_counter()
+    model, history = _fit_model(data.sequences, data.channels, args, progress=args.progress)
+    seconds = time.perf_counter() - start
+    steps = 2 * model.n_frames // 3
+    simulated = model.mean_trajectory(steps)
+    generator = torch.Generator(device=model.X.device).manual_seed(args.seed)
+    samples = model.simulate(steps // 2, samples=5, generator=generator)
+    report = _report(model, history, "synthetic:bat", seconds)
+    report["simulated_steps"] = steps
+    model.save(out / "model.pt", metadata={"source": "synthetic:bat", "frame_rate": data.frame_rate, "fit": report})
+    write_trajectory(out / "simulated.csv", model, simulated)
+    plot_latent_space(model, simulated=simulated, samples=samples, path=out / "fig2_latent_space.png",
+                      title="Synthetic bat flight: latent space")
+    plot_joint_angles(model, extrapolated=simulated, path=out / "fig3_joint_angles.png")
+    plot_loss(history, path=out / "loss.png")
+    write_json(out / "report.json", report)
+    print(
+        f"demo: fitted {model.n_frames} frames of synthetic bat flight ({model.data_dim} joint angles) "
+        f"to a {model.latent_dim}-D GPDM in {seconds:.1f} s (objective {history.final_objective:.3f}), "
+        f"simulated {steps} steps past the data; wrote {out}/"
+    )
+    return 0
+
+
+def _add_model_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--latent-dim", type=int, default=3, help="latent dimension q (default 3)")
+    parser.add_argument("--order", type=int, choices=(1, 2), default=2, help="dynamics order (default 2)")
+    parser.add_argument("--output", choices=("velocity", "position"), default="velocity",
+                        help="what the dynamics predict (default velocity)")
+    parser.add_argument("--kernel", choices=sorted(DYNAMICS_KERNELS), default="linear+rbf",
+                        help="dynamics kernel (default linear+rbf)")
+    parser.add_argument("--balance", type=_balance, default=1.0,
+                        help="dynamics weight lambda: a number, or 'auto' for D/q (B-GPDM); default 1")
+    parser.add_argument("--schedule", choices=SCHEDULES, default="joint", help="optimiser schedule (default joint)")
+    parser.add_argument("--rounds", type=int, default=100, help="outer rounds (default 100)")
+    parser.add_argument("--iterations", type=int, default=10, help="L-BFGS iterations per round (default 10)")
+    parser.add_argument("--tol", type=float, default=1e-9, help="relative improvement per round to stop at")
+    parser.add_argument("--progress", action="store_true", help="show a progress bar")
+
+
+def register(commands) -> None:
+    """Add ``fit``, ``simulate`` and ``demo`` to the ``torch-gpdm`` sub-parsers ``commands``."""
+    fit_parser = commands.add_parser("fit", help="fit a GPDM to motion data (AMC, bat CSV, CSV, NPY/NPZ)")
+    fit_parser.add_argument("data", type=Path, help="motion file: .amc, .csv (bat markers or plain), .npy, .npz")
+    _add_model_options(fit_parser)
+    fit_parser.add_argument("--out", type=Path, required=True, help="checkpoint to write (model.pt)")
+    fit_parser.add_argument("--report", type=Path, help="JSON report to write")
+    fit_parser.add_argument("--gaps", choices=("raise", "split", "interpolate"), default="raise",
+                            help="what to do with NaN gaps (CSV/NPY; default raise)")
+    fit_parser.add_argument("--frames", type=frame_range, help="frame range START:STOP (0-based)")
+    fit_parser.add_argument("--every", type=int, default=1, help="keep every n-th frame (default 1)")
+    fit_parser.add_argument("--markers", nargs="+", help="bat CSV: markers to use (e.g. shdR elbR wstR)")
+    fit_parser.add_argument("--columns", nargs="+", help="plain CSV: columns to use")
+    fit_parser.add_argument("--asf", type=Path, help="AMC: the skeleton's ASF file, for channel names")
+    fit_parser.set_defaults(run=cmd_fit)
+
+    sim_parser = commands.add_parser("simulate", help="simulate a trained model past its training data")
+    sim_parser.add_argument("model", type=Path, help="checkpoint written by 'fit' or 'demo'")
+    sim_parser.add_argument("--steps", type=int, default=200, help="number of new frames (default 200)")
+    sim_parser.add_argument("--samples", type=int, default=0, help="draw this many stochastic trajectories "
+                            "instead of the mean prediction")
+    sim_parser.add_argument("--seed", type=int, default=0, help="seed for --samples")
+    sim_parser.add_argument("--out", type=Path, required=True, help="CSV to write")
+    sim_parser.set_defaults(run=cmd_simulate)
+
+    demo_parser = commands.add_parser("demo", help="the main job end to end on built-in synthetic bat flight")
+    _add_model_options(demo_parser)
+    demo_parser.add_argument("--out", type=Path, default=Path("demo_out"), help="folder to write (default demo_out)")
+    demo_parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic flight")
+    demo_parser.add_argument("--quick", action="store_true", help="a short run (also when CI is set)")
+    demo_parser.set_defaults(run=cmd_demo)

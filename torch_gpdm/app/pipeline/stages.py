@@ -1,0 +1,424 @@
+"""``torch-gpdm pipeline``: a capture session or marker CSV to a flight model, cached per stage.
+
+Stages, each writing into the output folder ``DIR`` (see :mod:`.cache` for caching):
+
+1. ``markers``: 3-D markers ``markers.csv`` (AEML layout) from a marker CSV (a frame range and
+   every n-th frame), a capture session (detection and triangulation, in centimetres; its
+   unnamed tracks, kept in ``tracks.csv``, named with a GPDM prior when ``prior`` is given:
+   :mod:`.labels`) or ``synthetic``;
+2. ``joints``: joint angles ``joints.csv`` (radians / cm) of the bat skeleton fitted to the
+   markers, ``joints_report.json`` (residuals) and the calibrated ``skeleton.json``;
+3. ``gpdm``: a GPDM ``model.pt`` on every observed, moving joint coordinate except the torso
+   displacement ``body_x, body_y, body_z`` (as the paper does), and its latents ``latents.csv``;
+4. ``phases``: body speed from the base pose, split into accelerating / coasting phases
+   (:mod:`.phases`), ``phases.csv``, and how the phases separate on the manifold;
+5. ``figures``: ``fig4_flight_phases.png`` (the paper's Fig. 4), the latent space, the joint
+   angles with their reconstruction and the loss.
+
+``report.json`` says per stage whether it ran or was cached, its seconds and its key numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torch_gpdm.files import write_csv, write_json
+
+from .cache import StageCache, file_digest, stage_key
+from .phases import PHASE_NAMES, body_speed, dominant_period, find_phases, phase_separation, wingbeat_period
+from .sources import detect_and_triangulate, source_kind, synthetic_markers
+
+log = logging.getLogger("torch_gpdm.pipeline")
+
+__all__ = ["STAGES", "TORSO_DISPLACEMENT", "PipelineOptions", "run_pipeline"]
+
+STAGES = ("markers", "joints", "gpdm", "phases", "figures")
+#: joint coordinates left out of the GPDM: where the body is, not how it moves
+TORSO_DISPLACEMENT = ("body_x", "body_y", "body_z")
+#: skeleton points that carry the base pose; the speed needs at least three of them
+TORSO_POINTS = ("sternum", "lumbar", "shoulder_R", "shoulder_L")
+
+
+@dataclass
+class PipelineOptions:
+    """Options of every stage (a stage's cache key holds only the options it uses)."""
+
+    frames: tuple[int | None, int | None] | None = None  # marker rows START:STOP
+    every: int = 1  # keep every n-th marker frame
+    frame_rate: float | None = None  # Hz of the markers before ``every``; default: the source's
+    synthetic_frames: int = 240
+    seed: int = 0
+    skeleton: str = "bat"
+    mapping: dict[str, str] | None = None  # marker -> skeleton point (for named tracks)
+    prior: str | None = None  # GPDM checkpoint that names a session's unnamed tracks
+    session_scale: float = 100.0  # session (calibration) units -> skeleton units: metres -> cm
+    calibration: str = "constants"
+    smoothness: float = 0.0
+    latent_dim: int = 3
+    order: int = 2
+    kernel: str = "linear+rbf"
+    balance: float | str = 1.0
+    rounds: int = 100
+    iterations: int = 10
+    phase_smoothing: float | None = None  # frames; default half a wingbeat (the speed's period)
+    phase_min_length: int | None = None  # frames; default one wingbeat
+    quick: bool = False
+    progress: bool = False
+
+    def effective(self) -> PipelineOptions:
+        """The options after ``quick`` (a small, fast fit for tests and CI)."""
+        if not self.quick:
+            return self
+        out = PipelineOptions(**asdict(self))
+        out.rounds, out.iterations = min(self.rounds, 8), min(self.iterations, 5)
+        out.synthetic_frames = min(self.synthetic_frames, 160)
+        return out
+
+
+def _read_joints_csv(path) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """``(joint names, frames (T,), values (T, J))`` of a ``joints.csv`` (empty cells as NaN)."""
+    with open(path) as stream:
+        header = stream.readline().strip().split(",")
+    table = np.genfromtxt(path, delimiter=",", skip_header=1, dtype=np.float64, ndmin=2)
+    return header[1:], table[:, 0].astype(np.int64), table[:, 1:]
+
+
+class _Run:
+    """One pipeline run: the cache, the report and the chaining of stage keys."""
+
+    def __init__(self, out: Path, options: PipelineOptions):
+        self.out, self.options = out, options
+        self.cache = StageCache(out)
+        self.upstream: str | None = None
+        self.dirty = False
+        self.stages: dict[str, dict] = {}
+
+    def stage(self, name: str, options: dict, inputs: dict[str, Path], work) -> dict:
+        """Run ``work() -> (outputs, summary)`` unless its manifest is current; the summary."""
+        digests = {label: file_digest(path, exclude=self.out) for label, path in inputs.items()}
+        key = stage_key(name, options, digests, self.upstream)
+        started = time.perf_counter()
+        # once a stage has run, the ones after it run too: their inputs were just rewritten
+        manifest = None if self.dirty else self.cache.lookup(name, key)
+        if manifest is not None:
+            status = "cached"
+            log.info("%s: cached (%s)", name, ", ".join(manifest["outputs"]))
+        else:
+            status, self.dirty = "ran", True
+            self.cache.forget(name)
+            log.info("%s: running", name)
+            outputs, summary = work()
+            manifest = self.cache.record(name, key, outputs, summary, time.perf_counter() - started)
+        self.upstream = key
+        self.stages[name] = {"status": status, "seconds": time.perf_counter() - started,
+                             "seconds_when_run": manifest["seconds"], "outputs": sorted(manifest["outputs"]),
+                             **manifest["summary"]}
+        return manifest["summary"]
+
+
+def _markers_stage(run: _Run, source, kind: str) -> dict:
+    opts = run.options
+    target = run.out / "markers.csv"
+    if kind == "synthetic":
+        options = {"frames": opts.synthetic_frames, "seed": opts.seed, "every": opts.every}
+        inputs = {}
+    else:
+        options = {"frames": opts.frames, "every": opts.every}
+        inputs = {"source": Path(source)}
+        if kind == "session":
+            options.update(session_scale=opts.session_scale, prior=opts.prior,
+                           skeleton=opts.skeleton if opts.prior else None)
+            if opts.prior:
+                inputs["prior"] = Path(opts.prior)
+
+    def work():
+        from capture.files import MarkerTrajectories, read_markers_csv, write_markers_csv
+
+        summary: dict = {"source": str(source), "kind": kind}
+        if kind == "synthetic":
+            trajectory, truth = synthetic_markers(opts.synthetic_frames, seed=opts.seed)
+            summary["frame_rate"] = truth["frame_rate"]
+            summary["truth"] = {"transition_frame": truth["transition_frame"]}
+        elif kind == "session":
+            result, report = detect_and_triangulate(source, progress=opts.progress)
+            names, points = result.names, result.points * opts.session_scale
+            summary["frame_rate"] = report.get("frame_rate")
+            summary["capture"] = {k: report[k] for k in ("detections", "route") if k in report}
+            if opts.prior:
+                from kinematics import resolve_skeleton
+
+                from .labels import label_tracks_with_prior
+
+                write_markers_csv(run.out / "tracks.csv", names, points)
+                tree = resolve_skeleton(opts.skeleton)
+                names, points, summary["labels"] = label_tracks_with_prior(points, opts.prior, tree,
+                                                                           progress=opts.progress)
+            trajectory = MarkerTrajectories(names, points, source=str(source))
+        else:
+            trajectory = read_markers_csv(source)
+            summary["frame_rate"] = None
+        if kind != "synthetic" and opts.frames is not None:
+            trajectory = trajectory.rows(*opts.frames)
+        names, positions = trajectory.names, trajectory.points[:: opts.every]
+        if positions.shape[0] < 3:
+            raise ValueError(f"{source}: {positions.shape[0]} marker frames after --frames/--every; "
+                             "the pipeline needs at least 3")
+        write_markers_csv(target, names, positions)
+        summary.update(frames=int(positions.shape[0]), markers=list(names),
+                       visible_fraction=float(np.isfinite(positions).all(-1).mean()))
+        return ["markers.csv"] + (["tracks.csv"] if "labels" in summary else []), summary
+
+    return run.stage("markers", options, inputs, work)
+
+
+def _torso_check(tree, names, mapping) -> None:
+    from kinematics.markers import resolve_markers
+
+    _, points = resolve_markers(tree, names, mapping=mapping)
+    torso = [p for p in points if p in TORSO_POINTS]
+    if len(torso) < 3:
+        raise ValueError(f"the markers map to {len(torso)} torso point(s) ({', '.join(torso) or 'none'}); the "
+                         f"body's pose and speed need at least 3 of {', '.join(TORSO_POINTS)} (AEML names str, "
+                         "lmb, shdR, shdL; a capture session's unnamed tracks need a marker map, or a prior "
+                         "(--prior MODEL.pt) that names them)")
+
+
+def _joints_stage(run: _Run) -> dict:
+    opts = run.options
+    options = {"skeleton": opts.skeleton, "mapping": opts.mapping, "calibration": opts.calibration,
+               "smoothness": opts.smoothness}
+
+    def work():
+        from capture.files import read_markers_csv
+        from kinematics import resolve_skeleton, save_skeleton
+        from kinematics.trial import fit_trial
+
+        tree = resolve_skeleton(opts.skeleton)
+        trajectory = read_markers_csv(run.out / "markers.csv")
+        _torso_check(tree, trajectory.names, opts.mapping)
+        result = fit_trial(tree, trajectory, mapping=opts.mapping, calibration=opts.calibration,
+                           smoothness=opts.smoothness, progress=opts.progress)
+        report = result.report()
+        result.fit.write_csv(run.out / "joints.csv")
+        write_json(run.out / "joints_report.json", report)
+        save_skeleton(result.tree, run.out / "skeleton.json")
+        summary = {k: report[k] for k in ("frames", "frames_fitted", "median_residual", "p95_residual",
+                                          "unobserved_joints")}
+        summary["joints"] = len(result.fit.joint_names)
+        return ["joints.csv", "joints_report.json", "skeleton.json"], summary
+
+    return run.stage("joints", options, {}, work)
+
+
+def _gpdm_channels(names: list[str], values: np.ndarray, unobserved: list[str]) -> list[int]:
+    fitted = np.isfinite(values).all(1)
+    keep = []
+    for j, name in enumerate(names):
+        if name in TORSO_DISPLACEMENT or name in unobserved:
+            continue
+        if np.ptp(values[fitted, j]) <= 1e-9 * (1.0 + np.abs(values[fitted, j]).max()):
+            continue  # a joint that never moves carries nothing for the latent space
+        keep.append(j)
+    return keep
+
+
+def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
+    opts = run.options
+    options = {k: getattr(opts, k) for k in ("latent_dim", "order", "kernel", "balance", "rounds", "iterations")}
+
+    def work():
+        from torch_gpdm.model import GPDM
+        from torch_gpdm.training import fit
+
+        names, frames, values = _read_joints_csv(run.out / "joints.csv")
+        keep = _gpdm_channels(names, values, joints_summary.get("unobserved_joints", []))
+        channels = [names[j] for j in keep]
+        data = values[:, keep]
+        fitted = np.isfinite(data).all(1)
+        runs, rows, start = [], [], None
+        for t, good in enumerate(np.append(fitted, False)):
+            if good and start is None:
+                start = t
+            elif not good and start is not None:
+                if t - start > opts.order + 1:  # a run must hold at least one dynamics pair
+                    runs.append(torch.as_tensor(data[start:t]))
+                    rows.extend(range(start, t))
+                start = None
+        if not runs or len(channels) <= opts.latent_dim:
+            raise ValueError(f"joints.csv: {len(rows)} usable frames and {len(channels)} moving joints; the GPDM "
+                             f"needs runs longer than {opts.order + 1} frames and more joints than --latent-dim "
+                             f"{opts.latent_dim}")
+        model = GPDM(runs, latent_dim=opts.latent_dim, order=opts.order, kernel=opts.kernel, channels=channels)
+        model, history = fit(model, balance=opts.balance, rounds=opts.rounds, iterations=opts.iterations,
+                             progress=opts.progress)
+        report = history.as_dict()
+        report.update(frames=model.n_frames, sequences=len(runs), dims=model.data_dim, latent_dim=model.latent_dim)
+        model.save(run.out / "model.pt", metadata={"source": "pipeline", "channels": channels,
+                                                   "frames": frames[rows].tolist(), "fit": report,
+                                                   "objective": list(history.objective)})
+        latents = model.X.detach().cpu().numpy()
+        write_csv(run.out / "latents.csv", ["frame"] + [f"x{i + 1}" for i in range(latents.shape[1])],
+                  ([int(frames[r])] + [repr(float(v)) for v in x] for r, x in zip(rows, latents)))
+        summary = {"channels": channels, "frames": int(model.n_frames), "sequences": len(runs),
+                   "final_objective": float(history.final_objective), "rounds": int(history.rounds)}
+        return ["model.pt", "latents.csv"], summary
+
+    return run.stage("gpdm", options, {}, work)
+
+
+def _frame_rate(run: _Run, markers_summary: dict) -> float | None:
+    rate = run.options.frame_rate or markers_summary.get("frame_rate")
+    return None if rate is None else float(rate) / run.options.every
+
+
+def _phases_stage(run: _Run, markers_summary: dict) -> dict:
+    opts = run.options
+    frame_rate = _frame_rate(run, markers_summary)
+    options = {"smoothing": opts.phase_smoothing, "min_length": opts.phase_min_length, "frame_rate": frame_rate}
+
+    def work():
+        names, frames, values = _read_joints_csv(run.out / "joints.csv")
+        base = values[:, [names.index(n) for n in TORSO_DISPLACEMENT]]
+        fitted = np.isfinite(base).all(1)
+        if fitted.sum() < 3:
+            raise ValueError("joints.csv: fewer than 3 fitted frames; no body speed")
+        rows = np.flatnonzero(fitted)
+        # gaps are bridged linearly: the speed is a property of the flight, not of the fit
+        filled = np.stack([np.interp(np.arange(len(base)), rows, base[rows, k]) for k in range(3)], 1)
+        filled = filled[rows[0]: rows[-1] + 1]
+        speed = body_speed(filled, frame_rate)
+        n = len(speed)
+        from capture.files import read_markers_csv
+
+        markers = read_markers_csv(run.out / "markers.csv")
+        flapping, wingbeat = wingbeat_period(markers.points[rows[0]: rows[-1] + 1])
+        wingbeat = wingbeat or dominant_period(speed)  # no flapping marker: the speed's own surge
+        smoothing = opts.phase_smoothing if opts.phase_smoothing is not None else \
+            (wingbeat / 2 if wingbeat else max(2.0, n / 30))
+        min_length = opts.phase_min_length if opts.phase_min_length is not None else \
+            (max(3, round(wingbeat)) if wingbeat else max(3, n // 10))
+        phases = find_phases(speed, smoothing=smoothing, min_length=min_length)
+        phase_frames = frames[rows[0]: rows[-1] + 1]
+        write_csv(run.out / "phases.csv", ["frame", "speed", "smoothed_speed", "acceleration", "phase"],
+                  ([int(f), repr(float(s)), repr(float(m)), repr(float(a)), PHASE_NAMES[k]]
+                   for f, s, m, a, k in zip(phase_frames, speed, phases.smoothed_speed, phases.acceleration,
+                                            phases.labels)))
+        latents = np.genfromtxt(run.out / "latents.csv", delimiter=",", skip_header=1, ndmin=2)
+        label_of = dict(zip(phase_frames.tolist(), phases.labels.tolist()))
+        on_manifold = np.array([f in label_of for f in latents[:, 0].astype(int)])
+        latent_labels = np.array([label_of[f] for f in latents[on_manifold, 0].astype(int)])
+        separation = phase_separation(latents[on_manifold, 1:], latent_labels)
+        summary = {"speed_unit": "length unit/s" if frame_rate else "length unit/frame", "frame_rate": frame_rate,
+                   "wingbeat_frames": wingbeat, "wingbeat_marker": markers.names[flapping],
+                   "smoothing_frames": float(smoothing), "min_length_frames": int(min_length),
+                   "speed": {"min": float(speed.min()), "median": float(np.median(speed)), "max": float(speed.max())},
+                   **phases.as_dict(frame_rate), "manifold": separation}
+        return ["phases.csv"], summary
+
+    return run.stage("phases", options, {}, work)
+
+
+def _figures_stage(run: _Run) -> dict:
+    def work():
+        from torch_gpdm.model import GPDM
+        from torch_gpdm.plotting import plot_joint_angles, plot_latent_space, plot_loss
+
+        from .figures import plot_flight_phases
+
+        model = GPDM.load(run.out / "model.pt")
+        table = np.genfromtxt(run.out / "phases.csv", delimiter=",", skip_header=1, dtype=str, ndmin=2)
+        frames = table[:, 0].astype(int)
+        speed, smoothed = table[:, 1].astype(float), table[:, 2].astype(float)
+        labels = np.array([PHASE_NAMES.index(p) for p in table[:, 4]])
+        latents = np.genfromtxt(run.out / "latents.csv", delimiter=",", skip_header=1, ndmin=2)
+        summary_path = run.cache.manifests / "phases.json"
+        phases = json.loads(summary_path.read_text())["summary"]
+        label_of = dict(zip(frames.tolist(), labels.tolist()))
+        latent_labels = np.array([label_of.get(int(f), -1) for f in latents[:, 0]])
+        unit = phases["speed_unit"]
+        time_axis = frames / phases["frame_rate"] if phases["frame_rate"] else frames
+        plot_flight_phases(time_axis, speed, smoothed, labels, latents[:, 1:], latent_labels,
+                           time_label="time (s)" if phases["frame_rate"] else "frame", speed_label=f"speed ({unit})",
+                           path=run.out / "fig4_flight_phases.png")
+        plot_latent_space(model, simulated=model.mean_trajectory(max(model.n_frames // 2, 2)),
+                          path=run.out / "fig2_latent_space.png", title="latent space")
+        plot_joint_angles(model, path=run.out / "fig3_joint_angles.png")
+        plot_loss(model.metadata.get("objective", []), path=run.out / "loss.png")
+        outputs = ["fig4_flight_phases.png", "fig2_latent_space.png", "fig3_joint_angles.png", "loss.png"]
+        return outputs, {"figures": outputs}
+
+    return run.stage("figures", {}, {}, work)
+
+
+def run_pipeline(source, out, options: PipelineOptions | None = None) -> dict:
+    """Run (or resume) the pipeline on ``source`` into the folder ``out``; the report (also
+    written to ``out/report.json``).
+
+    Args:
+        source: a marker CSV, a capture session folder / manifest, or ``"synthetic"``.
+        out: output folder (created); finished stages found there are reused.
+        options: :class:`PipelineOptions` (default options when omitted).
+    Raises:
+        FileNotFoundError: ``source`` does not exist.
+        ValueError: bad options, or data a stage cannot use (named in the message).
+    """
+    options = (options or PipelineOptions()).effective()
+    if options.every < 1:
+        raise ValueError(f"every must be >= 1, got {options.every}")
+    if options.latent_dim < 1:
+        raise ValueError(f"latent_dim must be >= 1, got {options.latent_dim}")
+    if not (np.isfinite(options.session_scale) and options.session_scale > 0):
+        raise ValueError(f"session_scale must be a positive number, got {options.session_scale!r}")
+    kind = source_kind(source)
+    if options.prior is not None:
+        if kind != "session":
+            raise ValueError(f"a prior names a capture session's unnamed tracks; {source} is "
+                             f"{'the synthetic flight' if kind == 'synthetic' else 'a marker CSV'}, whose markers "
+                             "have names already")
+        if options.mapping is not None:
+            raise ValueError("give a marker map or a prior for the session's tracks, not both")
+        if not Path(options.prior).is_file():
+            raise FileNotFoundError(f"no GPDM checkpoint at {options.prior} (the prior that names the tracks)")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run = _Run(out, options)
+    started = time.perf_counter()
+    steps = [lambda: _markers_stage(run, source, kind), lambda: _joints_stage(run),
+             lambda: _gpdm_stage(run, run.stages["joints"]), lambda: _phases_stage(run, run.stages["markers"]),
+             lambda: _figures_stage(run)]
+    bar = None
+    if options.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(STAGES), desc="pipeline", unit="stage")
+    failed = None
+    try:
+        for name, step in zip(STAGES, steps):
+            if bar is not None:
+                bar.set_postfix_str(name)
+            try:
+                step()
+            except Exception as error:
+                failed = {"stage": name, "error": f"{type(error).__name__}: {error}"}
+                run.stages[name] = {"status": "failed", "error": failed["error"]}
+                raise
+            if bar is not None:
+                bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
+        # the report of this run, also when a stage failed (an interrupt leaves the last one)
+        report = {"source": str(source), "kind": kind, "out": str(out), "seconds": time.perf_counter() - started,
+                  "options": {k: v for k, v in asdict(options).items() if k != "progress"},
+                  "stages": run.stages, "failed": failed}
+        if failed is not None:
+            write_json(out / "report.json", report)
+    write_json(out / "report.json", report)
+    return report

@@ -1,0 +1,41 @@
+"""The GPDM as a motion prior for tracking, over any measurement model (ARCHITECTURE.md, rule 3).
+
+It knows the GPDM and a measurement model passed in, never a skeleton or a camera by name: those
+live in :mod:`torch_gpdm.app.measurement`.
+
+* :mod:`~torch_gpdm.tracking.tracker`: :func:`track`, the one entry point;
+* :mod:`~torch_gpdm.tracking.measurement`: :class:`PosedMeasurement`, the base of measurement
+  models (a latent-shaped body placed by a base pose), and rigid fits;
+* :mod:`~torch_gpdm.tracking.state`: the state, its propagation, settings and results;
+* :mod:`~torch_gpdm.tracking.filters`: the unscented, iterated and particle filters;
+* :mod:`~torch_gpdm.tracking.assignment`: labelling detections by the prediction;
+* :mod:`~torch_gpdm.tracking.labelling`: the first frame's labels from the prior's poses.
+"""
+
+from .assignment import Assignment, FrameLabels, assign_detections
+from .filters import IteratedTracker, ParticleTracker, UnscentedTracker
+from .labelling import Located, locate_markers, start_rotations
+from .measurement import PosedMeasurement, fit_rigid, rotation_matrix, weighted_rigid
+from .state import StateLayout, TrackerSettings, TrackResult
+from .tracker import METHODS, track
+
+__all__ = [
+    "METHODS",
+    "Assignment",
+    "FrameLabels",
+    "IteratedTracker",
+    "Located",
+    "ParticleTracker",
+    "PosedMeasurement",
+    "StateLayout",
+    "TrackResult",
+    "TrackerSettings",
+    "UnscentedTracker",
+    "assign_detections",
+    "fit_rigid",
+    "locate_markers",
+    "rotation_matrix",
+    "start_rotations",
+    "track",
+    "weighted_rigid",
+]

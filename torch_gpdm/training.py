@@ -1,0 +1,266 @@
+"""Fitting a GPDM: L-BFGS schedules, closed-form weights, and a guard against divergence.
+
+Two schedules, both with ``w`` set in closed form at the start of every round:
+
+* ``"joint"`` (the original code's scheme): rounds of L-BFGS over the latents and the
+  log-hyperparameters together;
+* ``"alternating"`` (the bat-flight paper's): in each round, latents with the
+  hyperparameters held fixed, then hyperparameters with the latents held fixed.
+
+Both stop after ``rounds`` rounds or when a round improves the objective by less than
+``tol * (1 + |objective|)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, NamedTuple
+
+import torch
+from tqdm.auto import tqdm
+
+from .dynamics import resolve_balance
+from .errors import GPDMNumericalError
+
+if TYPE_CHECKING:  # annotations only: the model imports this module, not the reverse
+    from .model import GPDM
+
+log = logging.getLogger(__name__)
+
+SCHEDULES = ("joint", "alternating")
+
+#: up to this many frames a fit on the CPU runs on one intra-op thread (see :func:`fit`)
+SMALL_FIT_FRAMES = 512
+
+
+@contextmanager
+def _intra_op_threads(count: int | None):
+    """Run the block with ``torch.set_num_threads(count)`` (``None``: unchanged), then restore."""
+    previous = torch.get_num_threads()
+    if count is not None and count != previous:
+        torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != previous:
+            torch.set_num_threads(previous)
+
+
+def _fit_threads(model: GPDM, threads: int | str | None) -> int | None:
+    if threads == "auto":
+        small = model.n_frames <= SMALL_FIT_FRAMES and model.X.device.type == "cpu"
+        return 1 if small else None
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads must be 'auto', None or a positive integer, got {threads!r}")
+    return threads
+
+
+@dataclass
+class FitHistory:
+    """What a fit did: the objective after each round (``objective[0]`` is the start)."""
+
+    schedule: str
+    balance: float
+    objective: list[float] = field(default_factory=list)
+    evaluations: int = 0
+    rounds: int = 0
+    failed_evaluations: int = 0
+    converged: bool = False
+    seconds: float = 0.0
+
+    @property
+    def final_objective(self) -> float:
+        return self.objective[-1]
+
+    def as_dict(self) -> dict:
+        return {
+            "schedule": self.schedule,
+            "balance": self.balance,
+            "final_objective": self.final_objective,
+            "initial_objective": self.objective[0],
+            "rounds": self.rounds,
+            "iterations": self.evaluations,
+            "failed_evaluations": self.failed_evaluations,
+            "converged": self.converged,
+            "seconds": self.seconds,
+            "objective_history": self.objective,
+        }
+
+
+class FitResult(NamedTuple):
+    model: GPDM
+    history: FitHistory
+
+
+class _Objective:
+    """The closure L-BFGS calls: objective and gradient on the given parameters.
+
+    A kernel that cannot be factored or a non-finite value at a trial point becomes a large
+    finite penalty with zero gradient, so the line search backs off instead of stepping into NaN.
+    """
+
+    def __init__(self, model: GPDM, params: list[torch.nn.Parameter], balance: float, history: FitHistory):
+        self.model, self.params, self.balance, self.history = model, params, balance, history
+        self.best = math.inf
+
+    def __call__(self) -> torch.Tensor:
+        for p in self.params:
+            p.grad = None
+        self.history.evaluations += 1
+        try:
+            value = self.model.neg_log_posterior(self.balance, boxed_priors=True)
+            if torch.isfinite(value):
+                value.backward()
+                if all(p.grad is None or torch.isfinite(p.grad).all() for p in self.params):
+                    self.best = min(self.best, value.detach().item())
+                    return value.detach()
+        except GPDMNumericalError:
+            pass
+        self.history.failed_evaluations += 1
+        for p in self.params:
+            p.grad = torch.zeros_like(p)
+        anchor = self.best if math.isfinite(self.best) else 0.0
+        like = self.params[0]
+        return torch.tensor(anchor + 1e4 * (1.0 + abs(anchor)), dtype=like.dtype, device=like.device)
+
+
+def _lbfgs(params, iterations: int) -> torch.optim.LBFGS:
+    return torch.optim.LBFGS(
+        params,
+        lr=1.0,
+        max_iter=iterations,
+        history_size=20,
+        tolerance_grad=1e-9,
+        tolerance_change=1e-12,
+        line_search_fn="strong_wolfe",
+    )
+
+
+def _snapshot(model: GPDM) -> dict[str, torch.Tensor]:
+    return {name: p.detach().clone() for name, p in model.named_parameters()}
+
+
+def _objective_or_nan(model: GPDM, balance: float) -> float:
+    try:
+        with torch.no_grad():
+            return float(model.neg_log_posterior(balance))
+    except GPDMNumericalError:
+        return math.nan
+
+
+def _all_finite(model: GPDM) -> bool:
+    return all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def fit(
+    model: GPDM,
+    *,
+    schedule: str = "joint",
+    balance=1.0,
+    rounds: int = 100,
+    iterations: int = 10,
+    tol: float = 1e-9,
+    update_w: bool = True,
+    progress: bool = False,
+    callback=None,
+    threads: int | str | None = "auto",
+) -> FitResult:
+    """Fit ``model`` in place by maximising the GPDM posterior.
+
+    Args:
+        schedule: ``"joint"`` or ``"alternating"`` (see the module docstring).
+        balance: ``1.0`` (GPDM), ``"auto"`` (B-GPDM, ``D/q``) or any positive float.
+        rounds: at most this many rounds; ``iterations``: L-BFGS iterations per block and round.
+        tol: stop when a round improves the objective by less than ``tol * (1 + |f|)``.
+        update_w: set ``w`` in closed form at the start of each round (the original's scheme).
+        progress: show a progress bar over rounds.
+        callback: called as ``callback(round, objective)`` after each round.
+        threads: torch intra-op threads during the fit, restored afterwards. ``"auto"``: one
+            thread for CPU models of at most ``SMALL_FIT_FRAMES`` frames, whose kernel matrices
+            are too small to split (waking OpenMP threads for a 130 x 130 Cholesky cost more than
+            it saved: 2-4x slower on a busy 2-core machine), else unchanged; ``None``: unchanged.
+
+    Returns:
+        ``FitResult(model, history)``; ``history.objective`` holds the objective at the start
+        and after each round.
+
+    Raises:
+        GPDMNumericalError: the parameters became non-finite; the model is restored to its last
+            finite state first, and the message says what to try.
+    """
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    if rounds < 1 or iterations < 1:
+        raise ValueError(f"rounds and iterations must be >= 1, got {rounds} and {iterations}")
+    lam = resolve_balance(balance, model.data_dim, model.latent_dim)
+    with _intra_op_threads(_fit_threads(model, threads)):
+        return _fit(model, schedule, lam, rounds, iterations, tol, update_w, progress, callback)
+
+
+def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, tol: float, update_w: bool,
+         progress: bool, callback) -> FitResult:
+    history = FitHistory(schedule=schedule, balance=lam)
+    start = time.perf_counter()
+    latents, hypers = [model.X], model.hyperparameters()
+    blocks = [latents + hypers] if schedule == "joint" else [latents, hypers]
+    # Only the optimised tensors get gradients; w is always set in closed form.
+    model.log_w.requires_grad_(False)
+    closures = [_Objective(model, block, lam, history) for block in blocks]
+    optimisers = [_lbfgs(block, iterations) for block in blocks]
+
+    with torch.no_grad():
+        if update_w:
+            model.update_w()
+        current = float(model.neg_log_posterior(lam))
+    if not math.isfinite(current):
+        raise GPDMNumericalError(
+            f"the objective is {current} at the initial parameters: check the data for huge values "
+            "and try standardising it or fewer latent dimensions"
+        )
+    history.objective.append(current)
+    good = _snapshot(model)
+    bar = tqdm(range(rounds), desc=f"GPDM fit ({schedule})", disable=not progress, leave=False)
+    try:
+        for round_index in bar:
+            if update_w and round_index > 0:
+                model.update_w()
+            for optimiser, closure in zip(optimisers, closures):
+                optimiser.step(closure)
+                # The boxed objective is flat outside [1e-6, 1e6]: clamping changes nothing.
+                model.obs_kernel.project_to_box()
+                model.dyn_kernel.project_to_box()
+            previous, current = current, _objective_or_nan(model, lam)
+            if not (_all_finite(model) and math.isfinite(current)):
+                model.load_state_dict({**model.state_dict(), **good})
+                raise GPDMNumericalError(
+                    f"the fit diverged in round {round_index + 1} (non-finite parameters or objective); the "
+                    "model was restored to its last finite state. Try balance='auto', fewer latent "
+                    "dimensions, standardised data, or fewer iterations per round."
+                )
+            history.objective.append(current)
+            history.rounds = round_index + 1
+            good = _snapshot(model)
+            bar.set_postfix(objective=f"{current:.6g}")
+            if callback is not None:
+                callback(round_index, current)
+            if abs(previous - current) < tol * (1.0 + abs(current)):
+                history.converged = True
+                break
+    finally:
+        bar.close()
+        model.log_w.requires_grad_(True)
+    history.seconds = time.perf_counter() - start
+    log.info(
+        "GPDM fit (%s): objective %.6f -> %.6f in %d rounds, %d evaluations, %.2f s",
+        schedule, history.objective[0], history.final_objective, history.rounds, history.evaluations, history.seconds,
+    )
+    if history.failed_evaluations:
+        log.warning(
+            "%d objective evaluations hit a non-factorable kernel or a non-finite value and were rejected",
+            history.failed_evaluations,
+        )
+    return FitResult(model, history)
