@@ -25,7 +25,15 @@ from .dh_table import read_dh_csv, write_dh_csv
 from .fitting import JointFit, fit_joint_angles
 from .markers import as_tensor, load_marker_map, resolve_markers
 from .skeleton_file import load_skeleton, resolve_skeleton, save_skeleton, skeleton_from_dict, skeleton_to_dict
-from .skeletons import AEML_BAT_MARKERS, BAT_LENGTHS, BUILTIN_SKELETONS, bat_skeleton, bat_wing, builtin_skeleton
+from .skeletons import (
+    AEML_BAT_MARKERS,
+    BAT_LENGTHS,
+    BUILTIN_SKELETONS,
+    bat_joint_groups,
+    bat_skeleton,
+    bat_wing,
+    builtin_skeleton,
+)
 from .trial import TrialFit, fit_trial
 from .urdf import to_urdf
 
@@ -41,6 +49,7 @@ __all__ = [
     "Segment",
     "TrialFit",
     "as_tensor",
+    "bat_joint_groups",
     "bat_skeleton",
     "bat_wing",
     "builtin_skeleton",

@@ -12,10 +12,18 @@ solution of the block before it (warm start; ``block=1`` starts each frame from 
 one). The first frame, the first frame after a long gap, and a block whose residual jumps
 start from the best of several batched random restarts; afterwards, all frames whose residual
 is still far above the trial's median are refitted from random starts and from their
-neighbours' solutions in one batch. Frames with fewer than ``min_markers`` markers are reported and
-skipped (their joint angles are NaN), never fitted to garbage. An optional final pass refines
-all frames together with a temporal smoothness term ``w |q_t - (q_{t-1} + q_{t+1}) / 2|^2``
-(neighbours held at their current values, Jacobi style).
+neighbours' solutions in one batch. A random start never moves a joint that no marker of the frame
+sees: it keeps the warm value. Frames with fewer than ``min_markers`` markers are reported and
+skipped (their joint angles are NaN), never fitted to garbage.
+
+Then (``continuous=True``, the default) the trajectory is made continuous in time
+(:mod:`kinematics.continuity`): a frame whose angles jump from its neighbour's is refitted from
+the neighbour's solution and kept on that branch when the markers allow it, joints a frame does
+not see are interpolated between the frames that see them, and unlimited revolute joints are
+unwrapped. An optional final pass refines all frames together with a temporal smoothness term
+``w |q_t - (q_{t-1} + q_{t+1}) / 2|^2`` (neighbours held at their current values, Jacobi style).
+Fit at the recording's full rate where it is high, and subsample afterwards: the warm starts and
+the continuity passes rely on neighbouring frames being close.
 """
 
 from __future__ import annotations
@@ -32,11 +40,17 @@ from tqdm.auto import tqdm
 
 from capture.files import write_csv
 
+from .continuity import frame_observed, hold_unobserved, joint_marker_mask, keep_on_branch, unwrap_angles
+from .determination import determine_joints
 from .dh import KinematicTree, listing
 
 __all__ = ["JointFit", "fit_joint_angles", "solve_frames"]
 
 log = logging.getLogger(__name__)
+
+#: pull of a frame's solution towards its warm start, relative to the frame's mean curvature
+#: (see ``solve_frames``' ``anchor``): negligible for a joint the markers pin down
+ANCHOR_WEIGHT = 1e-4
 
 
 @dataclass
@@ -55,6 +69,8 @@ class JointFit:
             the damped starting values).
         seconds: wall-clock time of the fit.
         length_unit: the data's unit (for the report).
+        determination: ``{joint: JointDetermination}``, how well the markers determine each
+            joint (:mod:`kinematics.determination`).
     """
 
     joint_names: list[str]
@@ -67,6 +83,20 @@ class JointFit:
     unobserved_joints: list[str] = field(default_factory=list)
     seconds: float = 0.0
     length_unit: str | None = None
+    determination: dict = field(default_factory=dict)
+
+    @property
+    def determined_joints(self) -> list[str]:
+        """The joints the markers determine (all of them when no determination was made)."""
+        if not self.determination:
+            return [j for j in self.joint_names if j not in self.unobserved_joints]
+        return [j for j in self.joint_names if self.determination[j].determined]
+
+    @property
+    def poorly_determined_joints(self) -> list[str]:
+        """Joints some marker moves that the markers still do not determine (see
+        :mod:`kinematics.determination`)."""
+        return [j for j, d in self.determination.items() if not d.determined and j not in self.unobserved_joints]
 
     @property
     def fitted(self) -> torch.Tensor:
@@ -97,6 +127,8 @@ class JointFit:
             "units": self.length_unit,
             "per_marker": per_marker,
             "unobserved_joints": list(self.unobserved_joints),
+            "poorly_determined_joints": self.poorly_determined_joints,
+            "joints": {name: d.as_dict() for name, d in self.determination.items()},
             "seconds": float(self.seconds),
         }
 
@@ -135,17 +167,19 @@ class JointFit:
 
 
 def _cost(tree, q, targets, weight, pidx, prior, prior_weight):
-    """Per-frame cost ``(N,)``: weighted squared marker error plus the prior term."""
+    """Per-frame cost ``(N,)``: weighted squared marker error plus the prior term (``prior_weight``
+    a float or ``(N, J)`` weights)."""
     x = tree.point_positions(q, pidx)
     cost = ((x - targets) ** 2 * weight).sum(dim=(-1, -2))
     if prior is not None:
-        cost = cost + prior_weight * ((q - prior) ** 2).sum(-1)
+        cost = cost + (prior_weight * (q - prior) ** 2).sum(-1)
     return cost
 
 
 def solve_frames(tree: KinematicTree, q0: torch.Tensor, targets: torch.Tensor, visible: torch.Tensor,
                  pidx: torch.Tensor, *, iterations: int = 30, tolerance: float = 1e-10,
-                 prior: torch.Tensor | None = None, prior_weight: float = 0.0, damping: float = 1e-6):
+                 prior: torch.Tensor | None = None, prior_weight: float = 0.0, damping: float = 1e-6,
+                 anchor: torch.Tensor | None = None, anchor_weight: float = 0.0):
     """Levenberg-Marquardt for ``N`` independent frames at once.
 
     Args:
@@ -159,6 +193,12 @@ def solve_frames(tree: KinematicTree, q0: torch.Tensor, targets: torch.Tensor, v
         prior, prior_weight: optional ``(N, J)`` values that ``q`` is pulled to with weight
             ``prior_weight`` (the smoothness pass).
         damping: absolute damping relative to the mean curvature (keeps unobserved joints put).
+        anchor, anchor_weight: optional ``(N, J)`` values (a neighbouring frame's solution) that
+            ``q`` is pulled to with ``anchor_weight`` times each frame's mean curvature at ``q0``:
+            a determined joint barely feels it, while a combination of joints the markers leave
+            free (the wrist against the digits' spreads) stays at the neighbour's values instead
+            of wandering. After the anchored solve a few free iterations follow, so the anchor
+            only chooses the basin. Not used together with ``prior``.
     Returns:
         ``q (N, J)`` and the final cost ``(N,)``.
     """
@@ -169,8 +209,17 @@ def solve_frames(tree: KinematicTree, q0: torch.Tensor, targets: torch.Tensor, v
     lam = torch.full_like(cost, 1e-3)
     # a frame fitted to rounding error is done, whatever its relative gain (tips seen alone)
     exact = 1e-20 * ((targets * weight) ** 2).sum(dim=(-1, -2)).clamp_min(1e-300)
-    eye = torch.eye(tree.n_joints, dtype=q.dtype, device=q.device)
     lower, upper = tree.lower.to(q), tree.upper.to(q)
+    anchored = anchor is not None and anchor_weight > 0
+    if anchored:
+        if prior is not None:
+            raise ValueError("solve_frames takes a prior or an anchor, not both")
+        _, jac = tree.point_jacobian(q, pidx)
+        jw = (jac * weight.unsqueeze(-1)).flatten(1, 2)
+        curvature = (jw ** 2).sum(1).mean(-1, keepdim=True)  # (N, 1): mean diagonal of J^T J
+        prior, prior_weight = anchor, anchor_weight * curvature
+        cost = _cost(tree, q, targets, weight, pidx, prior, prior_weight)
+    pw = torch.as_tensor(prior_weight, dtype=q.dtype, device=q.device).expand_as(q)
     for _ in range(iterations):
         x, jac = tree.point_jacobian(q, pidx)  # (N, P, 3), (N, P, 3, J)
         residual = (x - targets) * weight
@@ -178,8 +227,8 @@ def solve_frames(tree: KinematicTree, q0: torch.Tensor, targets: torch.Tensor, v
         hessian = jw.transpose(1, 2) @ jw
         gradient = (jw.transpose(1, 2) @ residual.flatten(1, 2).unsqueeze(-1)).squeeze(-1)
         if prior is not None:
-            hessian = hessian + prior_weight * eye
-            gradient = gradient + prior_weight * (q - prior)
+            hessian = hessian + torch.diag_embed(pw)
+            gradient = gradient + pw * (q - prior)
         # active set: a joint on a limit whose descent direction leaves the box is held there
         held = ((q <= lower) & (gradient > 0)) | ((q >= upper) & (gradient < 0))
         if bool(held.any()):
@@ -203,6 +252,11 @@ def solve_frames(tree: KinematicTree, q0: torch.Tensor, targets: torch.Tensor, v
         done = (better & (gain < tolerance)) | (~better & (lam > 1e4)) | (cost <= exact)
         if bool(done.all()):
             break
+    if anchored:
+        # the anchor chose the basin; a few free iterations remove its pull on what the markers pin
+        # down (a direction they leave free has no gradient, and stays where the anchor put it)
+        return solve_frames(tree, q, targets, visible, pidx, iterations=iterations, tolerance=tolerance,
+                            damping=damping)
     return q, cost
 
 
@@ -222,9 +276,16 @@ def _random_starts(tree: KinematicTree, count: int, generator: torch.Generator, 
 
 def _observed_joints(tree: KinematicTree, pidx: torch.Tensor) -> torch.Tensor:
     """``(J,)`` bool: joints that move at least one of the points ``pidx``."""
-    frames = tree.frame_joint >= 0
-    joint_frame = torch.nonzero(frames).flatten()[torch.argsort(tree.frame_joint[frames])]
-    return tree.frame_ancestor[tree.point_frame[pidx]][:, joint_frame].any(dim=0)
+    return joint_marker_mask(tree, pidx).any(dim=0)
+
+
+def _keep_unseen(tree: KinematicTree, starts: torch.Tensor, guess: torch.Tensor | None, seen: torch.Tensor,
+                 pidx: torch.Tensor) -> torch.Tensor:
+    """``starts (N, J)`` with the joints that no marker seen in the frame (``seen (P,)``) moves set to
+    ``guess (J,)`` (or to the skeleton's zero pose): a random value there would be kept, unchecked."""
+    unseen = ~frame_observed(tree, seen.reshape(1, -1), pidx)[0]
+    fallback = tree.zero(dtype=starts.dtype) if guess is None else guess.reshape(-1)
+    return torch.where(unseen, fallback, starts)
 
 
 def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequence[str], *,
@@ -232,7 +293,7 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
                      block: int = 8, iterations: int = 12, restarts: int = 24, restart_gap: int = 10,
                      restart_factor: float = 2.5, smoothness: float = 0.0, polish_iterations: int = 10,
                      initial: torch.Tensor | None = None, start: torch.Tensor | None = None, repair: bool = True,
-                     seed: int = 0, progress: bool = False) -> JointFit:
+                     continuous: bool = True, seed: int = 0, progress: bool = False) -> JointFit:
     """Fit joint values to a marker trajectory (see the module docstring).
 
     Args:
@@ -256,6 +317,7 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
             nearest fitted neighbour.
         repair: after the sweep, refit from random starts the frames whose RMS residual exceeds
             ``restart_factor`` times the median (all such frames in one batch).
+        continuous: make the trajectory continuous in time (see the module docstring).
         seed: seed of the random starts.
         progress: show a progress bar.
     Raises:
@@ -311,8 +373,23 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
         angles = _repair(tree, angles, markers, visible, pidx, restart_factor, restarts // 2, 2 * iterations,
                          generator)
 
+    if continuous:
+        def solve(q0, targets, seen):
+            q, _ = solve_frames(tree, q0, targets, seen, pidx, iterations=iterations, anchor=q0,
+                                anchor_weight=ANCHOR_WEIGHT)
+            return q, _data_cost(tree, q, targets, seen, pidx)
+
+        # a refit that explains the markers within the trial's typical residual keeps the branch
+        noise = float(torch.nanmedian(_frame_rms(tree, angles, markers, visible, pidx)))
+        angles, moved = keep_on_branch(tree, angles, markers, visible, pidx, solve, floor=noise)
+        angles = hold_unobserved(angles, frame_observed(tree, visible, pidx))
+        if moved:
+            log.info("%s: %d frames refitted onto their neighbour's branch", tree.name, moved)
+
     if smoothness > 0 and polish_iterations > 0:
         angles = _smooth_pass(tree, angles, markers, visible, pidx, smoothness, polish_iterations)
+    if continuous:
+        angles = unwrap_angles(tree, angles)
 
     fitted_mask = torch.isfinite(angles).all(-1)
     residuals = torch.full((T, M), float("nan"), dtype=dtype, device=device)
@@ -321,19 +398,43 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
         dist = torch.linalg.vector_norm(x - markers[fitted_mask], dim=-1)
         residuals[fitted_mask] = torch.where(visible[fitted_mask], dist, torch.full_like(dist, float("nan")))
     unobserved = [j for j, seen in zip(tree.joint_names, observed.tolist()) if not seen]
+    determination = determine_joints(tree, angles, markers, points, marker_names, residuals) \
+        if bool(fitted_mask.any()) else {}
     return JointFit(list(tree.joint_names), angles, marker_names, points, residuals, frame_index, skipped,
-                    unobserved, time.perf_counter() - started, tree.length_unit)
+                    unobserved, time.perf_counter() - started, tree.length_unit, determination)
 
 
-def _best_of_restarts(tree, q_guess, target, seen, pidx, restarts, iterations, generator) -> torch.Tensor:
-    """``(J,)``: the best of ``restarts`` random starts, the zero pose and ``q_guess`` for one frame."""
+def _angular_distance(tree, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(..., )`` summed absolute joint differences, whole turns taken out of unlimited revolute joints."""
+    diff = a - b
+    free = (torch.tensor([bool(tree.is_revolute[tree.frame_index(j)]) for j in tree.joint_names], device=a.device)
+            & ~torch.isfinite(tree.lower) & ~torch.isfinite(tree.upper))
+    wrapped = torch.remainder(diff + math.pi, 2 * math.pi) - math.pi
+    return torch.where(free, wrapped, diff).abs().sum(-1)
+
+
+def _nearest_good(tree, q, cost, n_seen, guess, tolerance) -> torch.Tensor:
+    """Index of the candidate nearest to ``guess (J,)`` among those ``q (K, J)`` whose RMS residual
+    (``cost (K,)`` over ``n_seen`` markers) is within ``tolerance`` (data units) of the best: where the
+    markers cannot tell two branches apart, the neighbour's branch wins."""
+    rms = torch.sqrt(cost / max(float(n_seen), 1.0))
+    good = rms <= rms.min() * 1.05 + tolerance
+    if guess is None:
+        return torch.argmin(cost)
+    distance = torch.where(good, _angular_distance(tree, q, guess.reshape(1, -1)), torch.full_like(cost, math.inf))
+    return torch.argmin(distance)
+
+
+def _best_of_restarts(tree, q_guess, target, seen, pidx, restarts, iterations, generator, tolerance) -> torch.Tensor:
+    """``(J,)``: of ``restarts`` random starts, the zero pose and ``q_guess`` for one frame, the solution
+    nearest ``q_guess`` among those that fit within ``tolerance`` of the best."""
     starts = [_random_starts(tree, restarts, generator, target), tree.zero(1, dtype=target.dtype)]
     if q_guess is not None:
         starts.append(q_guess.reshape(1, -1))
-    starts = torch.cat(starts)
+    starts = _keep_unseen(tree, torch.cat(starts), q_guess, seen, pidx)
     n = starts.shape[0]
     q, cost = solve_frames(tree, starts, target.expand(n, -1, 3), seen.expand(n, -1), pidx, iterations=iterations)
-    return q[torch.argmin(cost)]
+    return q[_nearest_good(tree, q, cost, seen.sum(), q_guess, tolerance)]
 
 
 def _sweep(tree, markers, visible, pidx, fitted, first, *, block, iterations, restarts, restart_gap,
@@ -350,12 +451,14 @@ def _sweep(tree, markers, visible, pidx, fitted, first, *, block, iterations, re
         current.append(t)
     blocks.append(current)
 
+    floor = _residual_floor(markers, visible)
+
     def restart(t: int, guess):
-        return _best_of_restarts(tree, guess, markers[t], visible[t], pidx, restarts, 3 * iterations, generator)
+        return _best_of_restarts(tree, guess, markers[t], visible[t], pidx, restarts, 3 * iterations, generator,
+                                 floor)
 
     bar = tqdm(total=len(fitted), desc=f"fit {tree.name}", unit="frame", disable=not progress)
     recent: list[float] = []  # per-frame RMS residuals of the last fitted frames
-    floor = _residual_floor(markers, visible)
     last, last_t, restarted = first, None, 0
     for rows in blocks:
         if last is None or last_t is None or rows[0] - last_t > restart_gap:
@@ -363,14 +466,18 @@ def _sweep(tree, markers, visible, pidx, fitted, first, *, block, iterations, re
             restarted += 1
         idx = torch.tensor(rows, dtype=torch.long, device=markers.device)
         n_seen = visible[idx].sum(-1).to(markers.dtype)
-        q, cost = solve_frames(tree, last.expand(len(rows), -1), markers[idx], visible[idx], pidx,
-                               iterations=iterations)
+        warm = last.expand(len(rows), -1)
+        q, _ = solve_frames(tree, warm, markers[idx], visible[idx], pidx, iterations=iterations, anchor=warm,
+                            anchor_weight=ANCHOR_WEIGHT)
+        cost = _data_cost(tree, q, markers[idx], visible[idx], pidx)
         rms = torch.sqrt(cost / n_seen)
         typical = float(np.median(recent)) if len(recent) >= block else None
         if typical is not None and float(rms.max()) > max(restart_factor * typical, floor):
             # the warm start has fallen into a worse basin (the wing folds fast): start afresh
-            fresh, fresh_cost = solve_frames(tree, restart(rows[0], last).expand(len(rows), -1), markers[idx],
-                                             visible[idx], pidx, iterations=iterations)
+            fresh_start = restart(rows[0], last).expand(len(rows), -1)
+            fresh, _ = solve_frames(tree, fresh_start, markers[idx], visible[idx], pidx, iterations=iterations,
+                                    anchor=fresh_start, anchor_weight=ANCHOR_WEIGHT)
+            fresh_cost = _data_cost(tree, fresh, markers[idx], visible[idx], pidx)
             better = fresh_cost < cost
             q = torch.where(better.unsqueeze(-1), fresh, q)
             rms = torch.where(better, torch.sqrt(fresh_cost / n_seen), rms)
@@ -382,6 +489,12 @@ def _sweep(tree, markers, visible, pidx, fitted, first, *, block, iterations, re
     bar.close()
     log.info("%s: %d blocks, %d restarts", tree.name, len(blocks), restarted)
     return angles
+
+
+def _data_cost(tree, q, markers, visible, pidx) -> torch.Tensor:
+    """``(N,)`` squared marker error of ``q (N, J)`` over the visible markers."""
+    sq = ((tree.point_positions(q, pidx) - markers) ** 2).sum(-1)
+    return torch.where(visible, sq, torch.zeros_like(sq)).sum(-1)
 
 
 def _fill_from_neighbours(angles: torch.Tensor) -> torch.Tensor:
@@ -433,15 +546,22 @@ def _repair(tree, angles, markers, visible, pidx, factor, restarts, iterations, 
     T = angles.shape[0]
     candidates = [filled[bad], filled[(bad - 1).clamp(min=0)], filled[(bad + 1).clamp(max=T - 1)],
                   tree.zero(len(bad), dtype=angles.dtype)]
-    candidates += [_random_starts(tree, len(bad), generator, angles) for _ in range(restarts)]
+    unseen = ~frame_observed(tree, visible[bad], pidx)
+    candidates += [torch.where(unseen, filled[bad], _random_starts(tree, len(bad), generator, angles))
+                   for _ in range(restarts)]
     k = len(candidates)
     starts = torch.stack(candidates, dim=1).reshape(len(bad) * k, -1)
     target = markers[bad].repeat_interleave(k, dim=0)
     seen = visible[bad].repeat_interleave(k, dim=0)
     q, cost = solve_frames(tree, starts, target, seen, pidx, iterations=iterations)
     cost = cost.reshape(len(bad), k)
-    best = torch.argmin(cost, dim=1)
-    q = q.reshape(len(bad), k, -1)[torch.arange(len(bad)), best]
+    q = q.reshape(len(bad), k, -1)
+    # of the candidates that fit about as well as the best, the one nearest the frame before
+    rms = torch.sqrt(cost / visible[bad].sum(-1, keepdim=True).clamp_min(1))
+    good = rms <= rms.min(dim=1, keepdim=True).values * 1.05 + _residual_floor(markers, visible)
+    distance = _angular_distance(tree, q, filled[(bad - 1).clamp(min=0)].unsqueeze(1))
+    best = torch.argmin(torch.where(good, distance, torch.full_like(distance, math.inf)), dim=1)
+    q = q[torch.arange(len(bad)), best]
     old = rms[bad] ** 2 * visible[bad].sum(-1)
     better = cost[torch.arange(len(bad)), best] < old
     angles = angles.clone()

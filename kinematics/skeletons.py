@@ -33,6 +33,7 @@ __all__ = [
     "BUILTIN_SKELETONS",
     "bat_skeleton",
     "bat_wing",
+    "bat_joint_groups",
     "builtin_skeleton",
 ]
 
@@ -241,5 +242,45 @@ def builtin_skeleton(name: str) -> KinematicTree:
         return BUILTIN_SKELETONS[name]()
     except KeyError:
         raise ValueError(f"no built-in skeleton named {name!r} (built-in: {', '.join(BUILTIN_SKELETONS)})") from None
+
+
+#: the links at the root of each part of the bat (:func:`bat_joint_groups`)
+_PART_ROOTS = {"wing_R": "humerus_R", "wing_L": "humerus_L", "tail": "pelvis", "leg_R": "femur_R",
+               "leg_L": "femur_L"}
+
+
+def bat_joint_groups(tree: KinematicTree) -> dict[str, list[str]]:
+    """The joints of a bat skeleton by part: ``body_translation`` and ``body_rotation`` (the root
+    link's prismatic and revolute rows), ``wing_R`` / ``wing_L`` (everything from the humerus out),
+    ``leg_R`` / ``leg_L`` (from the femur) and ``tail`` (the pelvis' own joints); parts the tree
+    lacks are left out, so a skeleton without the bat's link names gives the body groups only."""
+    links = {link.name: link for link in tree.links()}
+    children: dict[str | None, list[str]] = {}
+    for link in links.values():
+        children.setdefault(link.parent, []).append(link.name)
+
+    def subtree(name: str, stop: set[str]) -> list[str]:
+        out, stack = [], [name]
+        while stack:
+            current = stack.pop()
+            out.extend(j.name for j in links[current].joints if j.type != "fixed")
+            stack.extend(c for c in children.get(current, []) if c not in stop)
+        return out
+
+    roots = children.get(None, [])
+    groups: dict[str, list[str]] = {}
+    if roots:
+        base = links[roots[0]].joints
+        groups["body_translation"] = [j.name for j in base if j.type == "prismatic"]
+        groups["body_rotation"] = [j.name for j in base if j.type == "revolute"]
+    part_links = set(_PART_ROOTS.values())
+    for part, root in _PART_ROOTS.items():
+        if root in links:
+            # the tail stops at the legs that hang from the pelvis
+            joints = subtree(root, part_links - {root})
+            if joints:
+                groups[part] = [j for j in tree.joint_names if j in set(joints)]
+    return groups
+
 
 del _s, _k
