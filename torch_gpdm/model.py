@@ -268,14 +268,15 @@ class GPDM(nn.Module):
         """A :class:`~torch_gpdm.predict.MotionPrior` (batched one-step predictive) of this model."""
         return predict.MotionPrior(self)
 
-    def mean_trajectory(self, steps: int, start=None) -> torch.Tensor:
+    def mean_trajectory(self, steps: int, start=None, **options) -> torch.Tensor:
         """Mean prediction of ``steps`` new latent states ``(steps, q)``; default start: the end of
-        the training data."""
-        return predict.mean_trajectory(self, steps, start=start)
+        the training data. A rollout that diverges raises :class:`GPDMNumericalError` (see
+        :func:`torch_gpdm.predict.simulate`)."""
+        return predict.mean_trajectory(self, steps, start=start, **options)
 
-    def simulate(self, steps: int, *, start=None, samples: int | None = 1, generator=None) -> torch.Tensor:
+    def simulate(self, steps: int, *, start=None, samples: int | None = 1, generator=None, **options) -> torch.Tensor:
         """Stochastic latent trajectories ``(samples, steps, q)``; see :func:`torch_gpdm.predict.simulate`."""
-        return predict.simulate(self, steps, start=start, samples=samples, generator=generator)
+        return predict.simulate(self, steps, start=start, samples=samples, generator=generator, **options)
 
     def project(self, latents, *, with_variance: bool = True):
         """Observation mean and variance ``(..., D)`` in the data's units at ``latents (..., q)``."""

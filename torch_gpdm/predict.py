@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from .errors import GPDMNumericalError
 from .linalg import safe_cholesky
 
 if TYPE_CHECKING:  # annotations only: the model imports this module, not the reverse
@@ -142,23 +143,51 @@ def _start_states(model: GPDM, start) -> torch.Tensor:
     return start[..., -order:, :]
 
 
+#: a rollout that leaves the training latents' ball by this many times its radius has diverged
+DIVERGENCE_RADII = 10.0
+
+
 @torch.no_grad()
-def mean_trajectory(model: GPDM, steps: int, start=None) -> torch.Tensor:
+def mean_trajectory(model: GPDM, steps: int, start=None, *, max_radii: float = DIVERGENCE_RADII) -> torch.Tensor:
     """Mean prediction: ``steps`` new states ``(steps, q)`` from ``start`` (``(order, q)``,
-    default the end of the training data, so this extrapolates past it)."""
-    return simulate(model, steps, start=start, samples=None)
+    default the end of the training data, so this extrapolates past it). Raises
+    :class:`GPDMNumericalError` when it diverges (see :func:`simulate`)."""
+    return simulate(model, steps, start=start, samples=None, max_radii=max_radii)
+
+
+def _check_bounded(states: torch.Tensor, centre: torch.Tensor, limit: float, step: int) -> None:
+    distance = torch.linalg.vector_norm(states - centre, dim=-1)
+    if not bool(torch.isfinite(distance).all()) or float(distance.max()) > limit:
+        worst = float(distance.max()) if bool(torch.isfinite(distance).all()) else math.inf
+        raise GPDMNumericalError(
+            f"the rollout diverged at step {step}: a latent state {worst:.3g} from the training latents' centre, "
+            f"past {limit:.3g} (the learned dynamics are unstable there); nothing is returned. Refit with other "
+            "settings (e.g. balance='auto', a different kernel) or roll out fewer steps")
 
 
 @torch.no_grad()
-def simulate(model: GPDM, steps: int, *, start=None, samples: int | None = 1, generator: torch.Generator | None = None):
+def simulate(model: GPDM, steps: int, *, start=None, samples: int | None = 1, generator: torch.Generator | None = None,
+             max_radii: float = DIVERGENCE_RADII):
     """Roll the dynamics forward ``steps`` times from ``start (..., order, q)``.
 
     ``samples=None`` gives the mean prediction ``(steps, q)``; an integer draws that many
     stochastic trajectories ``(samples, steps, q)``, each step ``x_t ~ N(mean, var I)``,
     with noise from ``generator`` for reproducibility.
+
+    A rollout is bounded by construction only for some kernels (RBF dynamics fall back to the
+    prior mean far from the data; linear terms can grow without bound), so every step is checked:
+    a state farther than ``max_radii`` times the training latents' radius from their centre (plus,
+    for samples, ``max_radii`` times the spread their noise has added) or not finite stops the
+    rollout with :class:`GPDMNumericalError`, and nothing is returned.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
+    if not max_radii > 0:
+        raise ValueError(f"max_radii must be positive, got {max_radii!r}")
+    latents = model.X.detach()
+    centre = latents.mean(0)
+    radius = float(torch.linalg.vector_norm(latents - centre, dim=-1).max())
+    limit = max_radii * max(radius, float(torch.finfo(latents.dtype).tiny))
     prior = MotionPrior(model)
     history = _start_states(model, start)
     if samples is not None:
@@ -166,11 +195,15 @@ def simulate(model: GPDM, steps: int, *, start=None, samples: int | None = 1, ge
     states = []
     previous = history[..., -1, :]
     before = history[..., -2, :] if prior.order == 2 else None
+    spread = 0.0  # the largest variance the noise has added up to so far
     for _ in range(steps):
         mean, variance = prior.one_step(previous, before, with_variance=samples is not None)
         if samples is not None:
             noise = torch.randn(mean.shape, dtype=mean.dtype, device=mean.device, generator=generator)
             mean = mean + variance.sqrt().unsqueeze(-1) * noise
+            spread += float(variance.max())
+        # a sample may also wander by its own noise: the bound grows with that noise's spread
+        _check_bounded(mean, centre, limit + max_radii * math.sqrt(spread * mean.shape[-1]), len(states) + 1)
         states.append(mean)
         before, previous = previous, mean
     return torch.stack(states, dim=-2)
