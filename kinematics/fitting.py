@@ -557,8 +557,8 @@ def _repair(tree, angles, markers, visible, pidx, factor, restarts, iterations, 
     cost = cost.reshape(len(bad), k)
     q = q.reshape(len(bad), k, -1)
     # of the candidates that fit about as well as the best, the one nearest the frame before
-    rms = torch.sqrt(cost / visible[bad].sum(-1, keepdim=True).clamp_min(1))
-    good = rms <= rms.min(dim=1, keepdim=True).values * 1.05 + _residual_floor(markers, visible)
+    candidate_rms = torch.sqrt(cost / visible[bad].sum(-1, keepdim=True).clamp_min(1))
+    good = candidate_rms <= candidate_rms.min(dim=1, keepdim=True).values * 1.05 + _residual_floor(markers, visible)
     distance = _angular_distance(tree, q, filled[(bad - 1).clamp(min=0)].unsqueeze(1))
     best = torch.argmin(torch.where(good, distance, torch.full_like(distance, math.inf)), dim=1)
     q = q[torch.arange(len(bad)), best]

@@ -12,13 +12,14 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_fitting import WING_MARKERS, smooth_wing_motion, wing_markers
 
 from capture.files import read_markers_csv
 from kinematics import bat_joint_groups, bat_skeleton, fit_trial
 from kinematics.continuity import frame_observed, hold_unobserved, unwrap_angles
 from kinematics.fitting import fit_joint_angles
 from kinematics.skeletons import AEML_BAT_MARKERS, bat_wing
+
+from test_fitting import WING_MARKERS, smooth_wing_motion, wing_markers
 
 
 def test_unwrapping_removes_whole_turns_and_moves_no_point():

@@ -92,7 +92,10 @@ def test_a_prior_names_the_unnamed_tracks_of_a_session(session, tmp_path, monkey
     from torch_gpdm.app.pipeline.sources import synthetic_markers
 
     _, folder = session
-    trained = run_pipeline("synthetic", tmp_path / "prior", PipelineOptions(synthetic_frames=100, rounds=20))
+    # a prior that names markers models every joint a marker moves (the paper's manifold leaves
+    # out the body's displacement and the legs, whose markers it must also place)
+    trained = run_pipeline("synthetic", tmp_path / "prior", PipelineOptions(synthetic_frames=100, rounds=20,
+                                                                            joints="observed"))
     assert trained["stages"]["gpdm"]["status"] == "ran"
     truth, _ = synthetic_markers(48, seed=1)
     tracks, _ = _unnamed_tracks(truth.points, seed=3)

@@ -16,7 +16,7 @@ from torch_gpdm.app.pipeline.stages import STAGES, TORSO_DISPLACEMENT, PipelineO
 from torch_gpdm.datasets.synthetic import synthetic_bat_flight
 
 SYNTHETIC_FRAMES = 100
-OUTPUTS = ["markers.csv", "joints.csv", "joints_report.json", "skeleton.json", "model.pt", "latents.csv",
+OUTPUTS = ["markers.csv", "joints.csv", "joints_full.csv", "joints_report.json", "skeleton.json", "model.pt", "latents.csv",
            "phases.csv", "fig4_flight_phases.png", "fig2_latent_space.png", "fig3_joint_angles.png", "loss.png",
            "report.json"]
 
@@ -196,6 +196,16 @@ def test_real_marker_csv_subset(shared_file, tmp_path):
     model = GPDM.load(out / "model.pt")
     assert not set(TORSO_DISPLACEMENT) & set(model.channels)
     assert not any(name.endswith("_L_flexion") for name in model.channels)  # the trial has no left wing
+    # the paper's joints: the body's rotation and the wing joints the markers determine
+    groups = joints["groups"]
+    assert set(model.channels) <= set(groups["body_rotation"] + groups["wing_R"])
+    assert set(model.channels) <= set(joints["determined_joints"])
+    assert {"body_roll", "shoulder_R_flap", "elbow_R_flexion"} <= set(model.channels)
+    assert "hip_R_rotation" in joints["poorly_determined_joints"]
+    manifold = report["stages"]["gpdm"]["manifold"]
+    assert set(manifold["targets_met"]) == {"max_channel_step", "max_channel_range", "return_distance",
+                                            "step_ratio", "cycle_survival"}
+    assert manifold["max_channel_range"] < 2 * np.pi  # no wrapped angle
     # the body speed from the fitted base pose against the sternum marker's own speed
     from capture.files import read_markers_csv
 
@@ -204,6 +214,6 @@ def test_real_marker_csv_subset(shared_file, tmp_path):
     table = np.genfromtxt(out / "phases.csv", delimiter=",", skip_header=1, dtype=str)
     fitted = table[:, 1].astype(float)
     assert np.median(fitted) == pytest.approx(np.median(direct), rel=0.1)
-    assert report["stages"]["phases"]["speed_unit"] == "length unit/frame"
+    assert report["stages"]["phases"]["speed_unit"] == "cm/frame"  # the markers' unit (AEML files: cm)
     rerun = run_pipeline(path, out, _options(frames=(0, 96), every=2))
     assert all(stage["status"] == "cached" for stage in rerun["stages"].values())

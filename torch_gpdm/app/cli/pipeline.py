@@ -24,7 +24,7 @@ def cmd_pipeline(args) -> int:
         frames=args.frames, every=args.every, frame_rate=args.frame_rate, synthetic_frames=args.synthetic_frames,
         seed=args.seed, skeleton=args.skeleton, mapping=mapping, calibration=args.calibration,
         prior=str(args.prior) if args.prior else None, session_scale=args.session_scale,
-        smoothness=args.smoothness, latent_dim=args.latent_dim, order=args.order, kernel=args.kernel,
+        smoothness=args.smoothness, joints=args.joints, length_unit=args.length_unit, latent_dim=args.latent_dim, order=args.order, kernel=args.kernel,
         balance=args.balance, rounds=args.rounds, iterations=args.iterations, phase_smoothing=args.phase_smoothing,
         phase_min_length=args.phase_min_length, quick=args.quick or bool(os.environ.get("CI")),
         progress=args.progress)
@@ -40,7 +40,10 @@ def cmd_pipeline(args) -> int:
 
 def register(commands) -> None:
     """Add ``pipeline`` to the ``torch-gpdm`` subcommands."""
+    from torch_gpdm.app.pipeline.stages import JOINT_SELECTIONS, PipelineOptions
     from torch_gpdm.kernels import DYNAMICS_KERNELS
+
+    default = PipelineOptions()  # one source of the defaults, shown in --help
 
     parser = commands.add_parser(
         "pipeline", help="capture session or marker CSV -> markers, joint angles, GPDM, flight phases, figures "
@@ -49,7 +52,8 @@ def register(commands) -> None:
                         help="a capture session folder/manifest, a marker CSV (AEML layout) or 'synthetic'")
     parser.add_argument("--out", type=Path, required=True, help="output folder; finished stages there are reused")
     parser.add_argument("--frames", type=frame_range, help="marker rows START:STOP (0-based)")
-    parser.add_argument("--every", type=int, default=1, help="keep every n-th marker frame (default 1)")
+    parser.add_argument("--every", type=int, default=default.every, help="model every n-th frame; the joints are "
+                        f"fitted at the full rate first (default {default.every})")
     parser.add_argument("--frame-rate", type=float, help="Hz of the markers (default: the session's; a CSV has none, "
                         "and speeds are then per frame)")
     parser.add_argument("--synthetic-frames", type=int, default=240, help="frames of the 'synthetic' flight")
@@ -63,14 +67,26 @@ def register(commands) -> None:
                         "skeleton's (default 100: metres to cm)")
     parser.add_argument("--calibration", choices=("none", "lengths", "constants"), default="constants",
                         help="skeleton calibration on the trial (default constants)")
-    parser.add_argument("--smoothness", type=float, default=0.0, help="joint-angle smoothness weight")
-    parser.add_argument("--latent-dim", type=int, default=3, help="latent dimension q (default 3)")
-    parser.add_argument("--order", type=int, choices=(1, 2), default=2, help="dynamics order (default 2)")
-    parser.add_argument("--kernel", choices=sorted(DYNAMICS_KERNELS), default="linear+rbf",
-                        help="dynamics kernel (default linear+rbf)")
-    parser.add_argument("--balance", type=_balance, default=1.0, help="dynamics weight: a number or 'auto'")
-    parser.add_argument("--rounds", type=int, default=100, help="GPDM fit rounds (default 100)")
-    parser.add_argument("--iterations", type=int, default=10, help="L-BFGS iterations per round (default 10)")
+    parser.add_argument("--length-unit", default=default.length_unit,
+                        help=f"unit of the markers, for the report and figures (default {default.length_unit})")
+    parser.add_argument("--smoothness", type=float, default=default.smoothness,
+                        help=f"joint-angle smoothness weight (default {default.smoothness:g})")
+    parser.add_argument("--joints", choices=JOINT_SELECTIONS, default=default.joints,
+                        help="the GPDM's joints: 'paper' (the body's rotation and the wing joints the markers "
+                        "determine) or 'observed' (every joint a marker moves but the torso displacement; "
+                        f"default {default.joints})")
+    parser.add_argument("--latent-dim", type=int, default=default.latent_dim,
+                        help=f"latent dimension q (default {default.latent_dim})")
+    parser.add_argument("--order", type=int, choices=(1, 2), default=default.order,
+                        help=f"dynamics order (default {default.order})")
+    parser.add_argument("--kernel", choices=sorted(DYNAMICS_KERNELS), default=default.kernel,
+                        help=f"dynamics kernel (default {default.kernel})")
+    parser.add_argument("--balance", type=_balance, default=default.balance,
+                        help=f"dynamics weight: a number or 'auto' (D/q; default {default.balance})")
+    parser.add_argument("--rounds", type=int, default=default.rounds,
+                        help=f"GPDM fit rounds (default {default.rounds})")
+    parser.add_argument("--iterations", type=int, default=default.iterations,
+                        help=f"L-BFGS iterations per round (default {default.iterations})")
     parser.add_argument("--phase-smoothing", type=float, help="Gaussian sigma of the speed, frames "
                         "(default half a wingbeat, found from the speed)")
     parser.add_argument("--phase-min-length", type=int, help="shortest flight phase, frames "

@@ -1,10 +1,13 @@
-"""Figures of the pipeline that need more than a GPDM: the paper's Fig. 4 (flight phases).
+"""Figures of the pipeline that need more than a GPDM: the paper's Fig. 4 (flight phases), and the
+joints its Fig. 3 shows.
 
 Built on the Agg canvas like :mod:`torch_gpdm.plotting` (no display needed) and written
 atomically through its helpers.
 """
 
 from __future__ import annotations
+
+import re
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -13,10 +16,20 @@ from torch_gpdm.plotting import finish_figure, new_figure
 
 from .phases import PHASE_NAMES
 
-__all__ = ["PHASE_COLOURS", "plot_flight_phases"]
+__all__ = ["PHASE_COLOURS", "paper_channels", "plot_flight_phases"]
+
+#: the joints of the paper's Fig. 3: the shoulder's and elbow's rotations and the phalanges
+_PAPER_JOINTS = re.compile(r"^(shoulder_|elbow_|mcp\d|ip\d)")
 
 #: coasting, accelerating
 PHASE_COLOURS = ("tab:blue", "tab:red")
+
+
+def paper_channels(channels) -> list[str] | None:
+    """The channels of the paper's Fig. 3 among ``channels`` (the shoulder and elbow rotations and
+    the phalanges, in the model's order); ``None`` (the plot's own choice) when there are none."""
+    chosen = [c for c in channels or [] if _PAPER_JOINTS.match(c)]
+    return chosen or None
 
 
 def _phase_spans(axes, time, labels) -> None:

@@ -56,15 +56,28 @@ class Phases:
                 "frames": {name: int((self.labels == k).sum()) for k, name in enumerate(PHASE_NAMES)}}
 
 
-def body_speed(positions, frame_rate: float | None = None) -> np.ndarray:
-    """Speed ``(T,)`` of a body point ``positions (T, 3)``: central differences (one-sided at the
-    ends), in length units per second when ``frame_rate`` is given, else per frame."""
+def body_speed(positions, frame_rate: float | None = None, *, window: int = 0) -> np.ndarray:
+    """Speed ``(T,)`` of a body point ``positions (T, 3)``, in length units per second when
+    ``frame_rate`` is given, else per frame: central differences (one-sided at the ends), or with
+    ``window > 0`` the slope of a least-squares line through the ``2 window + 1`` frames around each
+    (cut at the ends, so the first and last speeds rest on ``window + 1`` frames, not on one
+    difference of two noisy ones)."""
     positions = np.asarray(positions, dtype=np.float64)
     if positions.ndim != 2 or positions.shape[1] != 3 or positions.shape[0] < 2:
         raise ValueError(f"body positions must be (T, 3) with T >= 2, got shape {positions.shape}")
     if not np.isfinite(positions).all():
         raise ValueError("body positions hold NaN or inf; fill or drop those frames first")
-    velocity = np.gradient(positions, axis=0)
+    if window < 0:
+        raise ValueError(f"window must be >= 0, got {window}")
+    if window == 0:
+        velocity = np.gradient(positions, axis=0)
+    else:
+        velocity = np.empty_like(positions)
+        for i in range(len(positions)):
+            lo, hi = max(0, i - window), min(len(positions), i + window + 1)
+            t = np.arange(lo, hi, dtype=np.float64)
+            t -= t.mean()
+            velocity[i] = t @ (positions[lo:hi] - positions[lo:hi].mean(0)) / (t @ t)
     return np.linalg.norm(velocity, axis=1) * (frame_rate if frame_rate else 1.0)
 
 

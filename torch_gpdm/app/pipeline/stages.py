@@ -2,14 +2,19 @@
 
 Stages, each writing into the output folder ``DIR`` (see :mod:`.cache` for caching):
 
-1. ``markers``: 3-D markers ``markers.csv`` (AEML layout) from a marker CSV (a frame range and
-   every n-th frame), a capture session (detection and triangulation, in centimetres; its
+1. ``markers``: 3-D markers ``markers.csv`` (AEML layout, at the recording's full rate) from a
+   marker CSV (a frame range), a capture session (detection and triangulation, in centimetres; its
    unnamed tracks, kept in ``tracks.csv``, named with a GPDM prior when ``prior`` is given:
    :mod:`.labels`) or ``synthetic``;
-2. ``joints``: joint angles ``joints.csv`` (radians / cm) of the bat skeleton fitted to the
-   markers, ``joints_report.json`` (residuals) and the calibrated ``skeleton.json``;
-3. ``gpdm``: a GPDM ``model.pt`` on every observed, moving joint coordinate except the torso
-   displacement ``body_x, body_y, body_z`` (as the paper does), and its latents ``latents.csv``;
+2. ``joints``: joint angles of the bat skeleton fitted to the markers at the full rate (so that
+   every frame starts from its neighbour's solution and stays on its branch: continuous angles),
+   then every n-th frame written to ``joints.csv`` (radians / cm); ``joints_report.json``
+   (residuals, and how well the markers determine each joint) and the calibrated ``skeleton.json``;
+3. ``gpdm``: a GPDM ``model.pt`` on the joints the paper models (``joints="paper"``: the body's
+   rotation and the wing joints the markers determine; not the torso displacement ``body_x,
+   body_y, body_z``, not poorly determined joints) and its latents ``latents.csv``; the report
+   measures the manifold (:mod:`.cycles`): channel steps and ranges, how closely the latent
+   trajectory returns after a wingbeat, and how much of the simulated cycle survives;
 4. ``phases``: body speed from the base pose, split into accelerating / coasting phases
    (:mod:`.phases`), ``phases.csv``, and how the phases separate on the manifold;
 5. ``figures``: ``fig4_flight_phases.png`` (the paper's Fig. 4), the latent space, the joint
@@ -32,14 +37,18 @@ import torch
 from torch_gpdm.files import write_csv, write_json
 
 from .cache import StageCache, file_digest, stage_key
+from .cycles import manifold_report
 from .phases import PHASE_NAMES, body_speed, dominant_period, find_phases, phase_separation, wingbeat_period
 from .sources import detect_and_triangulate, source_kind, synthetic_markers
 
 log = logging.getLogger("torch_gpdm.pipeline")
 
-__all__ = ["STAGES", "TORSO_DISPLACEMENT", "PipelineOptions", "run_pipeline"]
+__all__ = ["JOINT_SELECTIONS", "STAGES", "TORSO_DISPLACEMENT", "PipelineOptions", "run_pipeline"]
 
 STAGES = ("markers", "joints", "gpdm", "phases", "figures")
+#: ``paper``: the body's rotation and the determined wing joints; ``observed``: every joint some
+#: marker moves, except the torso displacement
+JOINT_SELECTIONS = ("paper", "observed")
 #: joint coordinates left out of the GPDM: where the body is, not how it moves
 TORSO_DISPLACEMENT = ("body_x", "body_y", "body_z")
 #: skeleton points that carry the base pose; the speed needs at least three of them
@@ -51,8 +60,9 @@ class PipelineOptions:
     """Options of every stage (a stage's cache key holds only the options it uses)."""
 
     frames: tuple[int | None, int | None] | None = None  # marker rows START:STOP
-    every: int = 1  # keep every n-th marker frame
+    every: int = 1  # model every n-th frame (the joints are fitted at the full rate)
     frame_rate: float | None = None  # Hz of the markers before ``every``; default: the source's
+    length_unit: str = "cm"  # of the markers (AEML files, the synthetic flight and sessions: cm)
     synthetic_frames: int = 240
     seed: int = 0
     skeleton: str = "bat"
@@ -61,10 +71,11 @@ class PipelineOptions:
     session_scale: float = 100.0  # session (calibration) units -> skeleton units: metres -> cm
     calibration: str = "constants"
     smoothness: float = 0.0
+    joints: str = "paper"  # the GPDM's channels: "paper" or "observed" (see JOINT_SELECTIONS)
     latent_dim: int = 3
     order: int = 2
-    kernel: str = "linear+rbf"
-    balance: float | str = 1.0
+    kernel: str = "rbf"  # bounded rollouts by construction; chosen on Cynopterus 01-06 (README)
+    balance: float | str = "auto"  # B-GPDM, D / q: the cyclic manifold (README)
     rounds: int = 100
     iterations: int = 10
     phase_smoothing: float | None = None  # frames; default half a wingbeat (the speed's period)
@@ -127,10 +138,10 @@ def _markers_stage(run: _Run, source, kind: str) -> dict:
     opts = run.options
     target = run.out / "markers.csv"
     if kind == "synthetic":
-        options = {"frames": opts.synthetic_frames, "seed": opts.seed, "every": opts.every}
+        options = {"frames": opts.synthetic_frames, "seed": opts.seed}
         inputs = {}
     else:
-        options = {"frames": opts.frames, "every": opts.every}
+        options = {"frames": opts.frames}
         inputs = {"source": Path(source)}
         if kind == "session":
             options.update(session_scale=opts.session_scale, prior=opts.prior,
@@ -166,9 +177,9 @@ def _markers_stage(run: _Run, source, kind: str) -> dict:
             summary["frame_rate"] = None
         if kind != "synthetic" and opts.frames is not None:
             trajectory = trajectory.rows(*opts.frames)
-        names, positions = trajectory.names, trajectory.points[:: opts.every]
-        if positions.shape[0] < 3:
-            raise ValueError(f"{source}: {positions.shape[0]} marker frames after --frames/--every; "
+        names, positions = trajectory.names, trajectory.points
+        if positions[:: opts.every].shape[0] < 3:
+            raise ValueError(f"{source}: {positions[:: opts.every].shape[0]} marker frames after --frames/--every; "
                              "the pipeline needs at least 3")
         write_markers_csv(target, names, positions)
         summary.update(frames=int(positions.shape[0]), markers=list(names),
@@ -190,14 +201,22 @@ def _torso_check(tree, names, mapping) -> None:
                          "(--prior MODEL.pt) that names them)")
 
 
+def _write_joints(path, fit, every: int):
+    """``joints.csv``: every ``every``-th fitted row, numbered ``0, 1, ...`` at the model's rate
+    (``joints_full.csv``: every row)."""
+    angles = fit.angles[::every].detach().cpu().numpy().astype(np.float64)
+    rows = ([k] + ["" if not np.isfinite(v) else repr(float(v)) for v in row] for k, row in enumerate(angles))
+    return write_csv(path, ["frame"] + list(fit.joint_names), rows)
+
+
 def _joints_stage(run: _Run) -> dict:
     opts = run.options
     options = {"skeleton": opts.skeleton, "mapping": opts.mapping, "calibration": opts.calibration,
-               "smoothness": opts.smoothness}
+               "smoothness": opts.smoothness, "every": opts.every}
 
     def work():
         from capture.files import read_markers_csv
-        from kinematics import resolve_skeleton, save_skeleton
+        from kinematics import bat_joint_groups, resolve_skeleton, save_skeleton
         from kinematics.trial import fit_trial
 
         tree = resolve_skeleton(opts.skeleton)
@@ -206,22 +225,37 @@ def _joints_stage(run: _Run) -> dict:
         result = fit_trial(tree, trajectory, mapping=opts.mapping, calibration=opts.calibration,
                            smoothness=opts.smoothness, progress=opts.progress)
         report = result.report()
-        result.fit.write_csv(run.out / "joints.csv")
+        report["every"] = opts.every
+        _write_joints(run.out / "joints.csv", result.fit, opts.every)
+        _write_joints(run.out / "joints_full.csv", result.fit, 1)
         write_json(run.out / "joints_report.json", report)
         save_skeleton(result.tree, run.out / "skeleton.json")
-        summary = {k: report[k] for k in ("frames", "frames_fitted", "median_residual", "p95_residual",
-                                          "unobserved_joints")}
-        summary["joints"] = len(result.fit.joint_names)
-        return ["joints.csv", "joints_report.json", "skeleton.json"], summary
+        summary = {k: report[k] for k in ("median_residual", "p95_residual", "unobserved_joints",
+                                          "poorly_determined_joints")}
+        kept = result.fit.fitted[:: opts.every]
+        summary.update(frames=int(kept.numel()), frames_fitted=int(kept.sum()), frames_full_rate=report["frames"],
+                       joints=len(result.fit.joint_names), determined_joints=result.fit.determined_joints,
+                       groups=bat_joint_groups(result.tree))
+        return ["joints.csv", "joints_full.csv", "joints_report.json", "skeleton.json"], summary
 
     return run.stage("joints", options, {}, work)
 
 
-def _gpdm_channels(names: list[str], values: np.ndarray, unobserved: list[str]) -> list[int]:
+def _gpdm_channels(names: list[str], values: np.ndarray, joints_summary: dict, selection: str) -> list[int]:
+    """Columns of ``joints.csv`` the GPDM models (see :data:`JOINT_SELECTIONS`)."""
+    unobserved = set(joints_summary.get("unobserved_joints", []))
+    allowed = None
+    if selection == "paper":
+        groups = joints_summary.get("groups") or {}
+        determined = set(joints_summary.get("determined_joints", names))
+        paper = [n for group, members in groups.items() if group == "body_rotation" or group.startswith("wing")
+                 for n in members]
+        # a skeleton without the bat's groups: every determined joint
+        allowed = (set(paper) if paper else set(names)) & determined
     fitted = np.isfinite(values).all(1)
     keep = []
     for j, name in enumerate(names):
-        if name in TORSO_DISPLACEMENT or name in unobserved:
+        if name in TORSO_DISPLACEMENT or name in unobserved or (allowed is not None and name not in allowed):
             continue
         if np.ptp(values[fitted, j]) <= 1e-9 * (1.0 + np.abs(values[fitted, j]).max()):
             continue  # a joint that never moves carries nothing for the latent space
@@ -231,14 +265,15 @@ def _gpdm_channels(names: list[str], values: np.ndarray, unobserved: list[str]) 
 
 def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
     opts = run.options
-    options = {k: getattr(opts, k) for k in ("latent_dim", "order", "kernel", "balance", "rounds", "iterations")}
+    options = {k: getattr(opts, k) for k in ("joints", "latent_dim", "order", "kernel", "balance", "rounds",
+                                             "iterations")}
 
     def work():
         from torch_gpdm.model import GPDM
         from torch_gpdm.training import fit
 
         names, frames, values = _read_joints_csv(run.out / "joints.csv")
-        keep = _gpdm_channels(names, values, joints_summary.get("unobserved_joints", []))
+        keep = _gpdm_channels(names, values, joints_summary, opts.joints)
         channels = [names[j] for j in keep]
         data = values[:, keep]
         fitted = np.isfinite(data).all(1)
@@ -260,6 +295,8 @@ def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
                              progress=opts.progress)
         report = history.as_dict()
         report.update(frames=model.n_frames, sequences=len(runs), dims=model.data_dim, latent_dim=model.latent_dim)
+        flapping, wingbeat = _wingbeat(run)
+        manifold = manifold_report(model, [r.numpy() for r in runs], wingbeat)
         model.save(run.out / "model.pt", metadata={"source": "pipeline", "channels": channels,
                                                    "frames": frames[rows].tolist(), "fit": report,
                                                    "objective": list(history.objective)})
@@ -267,10 +304,20 @@ def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
         write_csv(run.out / "latents.csv", ["frame"] + [f"x{i + 1}" for i in range(latents.shape[1])],
                   ([int(frames[r])] + [repr(float(v)) for v in x] for r, x in zip(rows, latents)))
         summary = {"channels": channels, "frames": int(model.n_frames), "sequences": len(runs),
-                   "final_objective": float(history.final_objective), "rounds": int(history.rounds)}
+                   "final_objective": float(history.final_objective), "rounds": int(history.rounds),
+                   "wingbeat_frames": wingbeat, "manifold": manifold}
         return ["model.pt", "latents.csv"], summary
 
     return run.stage("gpdm", options, {}, work)
+
+
+def _wingbeat(run: _Run) -> tuple[str | None, float | None]:
+    """The flapping marker and the wingbeat (frames at the model's rate), from the full-rate markers."""
+    from capture.files import read_markers_csv
+
+    markers = read_markers_csv(run.out / "markers.csv")
+    flapping, period = wingbeat_period(markers.points)
+    return markers.names[flapping], (None if period is None else period / run.options.every)
 
 
 def _frame_rate(run: _Run, markers_summary: dict) -> float | None:
@@ -281,24 +328,31 @@ def _frame_rate(run: _Run, markers_summary: dict) -> float | None:
 def _phases_stage(run: _Run, markers_summary: dict) -> dict:
     opts = run.options
     frame_rate = _frame_rate(run, markers_summary)
-    options = {"smoothing": opts.phase_smoothing, "min_length": opts.phase_min_length, "frame_rate": frame_rate}
+    options = {"smoothing": opts.phase_smoothing, "min_length": opts.phase_min_length, "frame_rate": frame_rate,
+               "length_unit": opts.length_unit}
 
     def work():
-        names, frames, values = _read_joints_csv(run.out / "joints.csv")
-        base = values[:, [names.index(n) for n in TORSO_DISPLACEMENT]]
+        _, frames, _ = _read_joints_csv(run.out / "joints.csv")
+        names, _, full = _read_joints_csv(run.out / "joints_full.csv")
+        base = full[:, [names.index(n) for n in TORSO_DISPLACEMENT]]
         fitted = np.isfinite(base).all(1)
-        if fitted.sum() < 3:
+        model_rows = np.arange(0, len(base), opts.every)
+        kept = np.flatnonzero(fitted[model_rows])
+        if len(kept) < 3:
             raise ValueError("joints.csv: fewer than 3 fitted frames; no body speed")
-        rows = np.flatnonzero(fitted)
-        # gaps are bridged linearly: the speed is a property of the flight, not of the fit
-        filled = np.stack([np.interp(np.arange(len(base)), rows, base[rows, k]) for k in range(3)], 1)
-        filled = filled[rows[0]: rows[-1] + 1]
-        speed = body_speed(filled, frame_rate)
+        known = np.flatnonzero(fitted)
+        # gaps are bridged linearly (the speed is a property of the flight, not of the fit); the
+        # speed is measured at the full rate over one model step each side, then taken every n-th
+        # frame, so no speed rests on one difference of two noisy frames (the edges included)
+        filled = np.stack([np.interp(np.arange(len(base)), known, base[known, k]) for k in range(3)], 1)
+        full_rate = None if frame_rate is None else frame_rate * opts.every
+        speed = body_speed(filled, full_rate, window=opts.every if opts.every > 1 else 0)[model_rows]
+        if full_rate is None:
+            speed = speed * opts.every  # per model frame
+        rows = np.arange(kept[0], kept[-1] + 1)
+        speed = speed[rows]
         n = len(speed)
-        from capture.files import read_markers_csv
-
-        markers = read_markers_csv(run.out / "markers.csv")
-        flapping, wingbeat = wingbeat_period(markers.points[rows[0]: rows[-1] + 1])
+        flapping, wingbeat = _wingbeat(run)
         wingbeat = wingbeat or dominant_period(speed)  # no flapping marker: the speed's own surge
         smoothing = opts.phase_smoothing if opts.phase_smoothing is not None else \
             (wingbeat / 2 if wingbeat else max(2.0, n / 30))
@@ -315,8 +369,9 @@ def _phases_stage(run: _Run, markers_summary: dict) -> dict:
         on_manifold = np.array([f in label_of for f in latents[:, 0].astype(int)])
         latent_labels = np.array([label_of[f] for f in latents[on_manifold, 0].astype(int)])
         separation = phase_separation(latents[on_manifold, 1:], latent_labels)
-        summary = {"speed_unit": "length unit/s" if frame_rate else "length unit/frame", "frame_rate": frame_rate,
-                   "wingbeat_frames": wingbeat, "wingbeat_marker": markers.names[flapping],
+        unit = opts.length_unit
+        summary = {"speed_unit": f"{unit}/s" if frame_rate else f"{unit}/frame", "frame_rate": frame_rate,
+                   "wingbeat_frames": wingbeat, "wingbeat_marker": flapping,
                    "smoothing_frames": float(smoothing), "min_length_frames": int(min_length),
                    "speed": {"min": float(speed.min()), "median": float(np.median(speed)), "max": float(speed.max())},
                    **phases.as_dict(frame_rate), "manifold": separation}
@@ -325,12 +380,13 @@ def _phases_stage(run: _Run, markers_summary: dict) -> dict:
     return run.stage("phases", options, {}, work)
 
 
-def _figures_stage(run: _Run) -> dict:
+def _figures_stage(run: _Run, gpdm_summary: dict) -> dict:
     def work():
+        from torch_gpdm.errors import GPDMNumericalError
         from torch_gpdm.model import GPDM
         from torch_gpdm.plotting import plot_joint_angles, plot_latent_space, plot_loss
 
-        from .figures import plot_flight_phases
+        from .figures import paper_channels, plot_flight_phases
 
         model = GPDM.load(run.out / "model.pt")
         table = np.genfromtxt(run.out / "phases.csv", delimiter=",", skip_header=1, dtype=str, ndmin=2)
@@ -347,12 +403,22 @@ def _figures_stage(run: _Run) -> dict:
         plot_flight_phases(time_axis, speed, smoothed, labels, latents[:, 1:], latent_labels,
                            time_label="time (s)" if phases["frame_rate"] else "frame", speed_label=f"speed ({unit})",
                            path=run.out / "fig4_flight_phases.png")
-        plot_latent_space(model, simulated=model.mean_trajectory(max(model.n_frames // 2, 2)),
-                          path=run.out / "fig2_latent_space.png", title="latent space")
-        plot_joint_angles(model, path=run.out / "fig3_joint_angles.png")
+        # the extrapolation: two wingbeats of mean prediction past the data (a rollout that
+        # diverges is left out of the figures and named in the report)
+        wingbeat = gpdm_summary.get("wingbeat_frames")
+        steps = max(2, round(2 * wingbeat) if wingbeat else model.n_frames // 2)
+        try:
+            future, note = model.mean_trajectory(steps), None
+        except GPDMNumericalError as error:
+            future, note = None, str(error)
+            log.warning("figures: no extrapolation: %s", error)
+        plot_latent_space(model, simulated=future, path=run.out / "fig2_latent_space.png", title="latent space")
+        plot_joint_angles(model, extrapolated=future, channels=paper_channels(model.channels),
+                          path=run.out / "fig3_joint_angles.png")
         plot_loss(model.metadata.get("objective", []), path=run.out / "loss.png")
         outputs = ["fig4_flight_phases.png", "fig2_latent_space.png", "fig3_joint_angles.png", "loss.png"]
-        return outputs, {"figures": outputs}
+        return outputs, {"figures": outputs, "extrapolated_steps": steps if future is not None else 0,
+                         "extrapolation_diverged": note}
 
     return run.stage("figures", {}, {}, work)
 
@@ -374,6 +440,8 @@ def run_pipeline(source, out, options: PipelineOptions | None = None) -> dict:
         raise ValueError(f"every must be >= 1, got {options.every}")
     if options.latent_dim < 1:
         raise ValueError(f"latent_dim must be >= 1, got {options.latent_dim}")
+    if options.joints not in JOINT_SELECTIONS:
+        raise ValueError(f"joints must be one of {JOINT_SELECTIONS}, got {options.joints!r}")
     if not (np.isfinite(options.session_scale) and options.session_scale > 0):
         raise ValueError(f"session_scale must be a positive number, got {options.session_scale!r}")
     kind = source_kind(source)
@@ -392,7 +460,7 @@ def run_pipeline(source, out, options: PipelineOptions | None = None) -> dict:
     started = time.perf_counter()
     steps = [lambda: _markers_stage(run, source, kind), lambda: _joints_stage(run),
              lambda: _gpdm_stage(run, run.stages["joints"]), lambda: _phases_stage(run, run.stages["markers"]),
-             lambda: _figures_stage(run)]
+             lambda: _figures_stage(run, run.stages["gpdm"])]
     bar = None
     if options.progress:
         from tqdm.auto import tqdm
