@@ -93,9 +93,11 @@ def test_a_prior_names_the_unnamed_tracks_of_a_session(session, tmp_path, monkey
 
     _, folder = session
     # a prior that names markers models every joint a marker moves (the paper's manifold leaves
-    # out the body's displacement and the legs, whose markers it must also place)
-    trained = run_pipeline("synthetic", tmp_path / "prior", PipelineOptions(synthetic_frames=100, rounds=20,
-                                                                            joints="observed"))
+    # out the body's displacement and the legs, whose markers it must also place), with the
+    # linear + RBF dynamics at balance 1 that labelling was measured with
+    prior_options = PipelineOptions(synthetic_frames=100, rounds=20, joints="observed", kernel="linear+rbf",
+                                    balance=1.0)
+    trained = run_pipeline("synthetic", tmp_path / "prior", prior_options)
     assert trained["stages"]["gpdm"]["status"] == "ran"
     truth, _ = synthetic_markers(48, seed=1)
     tracks, _ = _unnamed_tracks(truth.points, seed=3)

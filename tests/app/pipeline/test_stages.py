@@ -201,7 +201,7 @@ def test_real_marker_csv_subset(shared_file, tmp_path):
     assert set(model.channels) <= set(groups["body_rotation"] + groups["wing_R"])
     assert set(model.channels) <= set(joints["determined_joints"])
     assert {"body_roll", "shoulder_R_flap", "elbow_R_flexion"} <= set(model.channels)
-    assert "hip_R_rotation" in joints["poorly_determined_joints"]
+    assert joints["poorly_determined_joints"] and not set(model.channels) & set(joints["poorly_determined_joints"])
     manifold = report["stages"]["gpdm"]["manifold"]
     assert set(manifold["targets_met"]) == {"max_channel_step", "max_channel_range", "return_distance",
                                             "step_ratio", "cycle_survival"}

@@ -46,6 +46,8 @@ log = logging.getLogger("torch_gpdm.pipeline")
 __all__ = ["JOINT_SELECTIONS", "STAGES", "TORSO_DISPLACEMENT", "PipelineOptions", "run_pipeline"]
 
 STAGES = ("markers", "joints", "gpdm", "phases", "figures")
+#: the largest fraction of a channel's frames whose undetermined values may be bridged in time
+MAX_BRIDGED = 0.25
 #: ``paper``: the body's rotation and the determined wing joints; ``observed``: every joint some
 #: marker moves, except the torso displacement
 JOINT_SELECTIONS = ("paper", "observed")
@@ -263,6 +265,40 @@ def _gpdm_channels(names: list[str], values: np.ndarray, joints_summary: dict, s
     return keep
 
 
+def _bridge_undetermined(run: _Run, values: np.ndarray, keep: list[int]) -> tuple[np.ndarray, dict]:
+    """``joints.csv``'s columns ``keep``, with every value its frame's markers do not determine
+    (Gauss-Newton standard error above ``kinematics.determination.MAX_ERROR``: an occluded digit,
+    one marker for two joints) interpolated in time from the frames that determine it; and how
+    many values each channel had bridged. Ends are held at the nearest determined value."""
+    from capture.files import read_markers_csv
+    from kinematics import load_skeleton, resolve_markers
+    from kinematics.determination import MAX_ERROR, frame_standard_errors, residual_variance
+
+    tree = load_skeleton(run.out / "skeleton.json")
+    markers = read_markers_csv(run.out / "markers.csv")
+    used, points = resolve_markers(tree, markers.names, mapping=run.options.mapping)
+    every = run.options.every
+    target = torch.as_tensor(markers.select(used).points[::every], dtype=tree.theta.dtype)
+    q = torch.as_tensor(values, dtype=tree.theta.dtype)
+    ok = torch.isfinite(q).all(-1)
+    pidx = torch.tensor([tree.point_index(p) for p in points], dtype=torch.long)
+    visible = torch.isfinite(target[ok]).all(-1)
+    x = tree.point_positions(q[ok], pidx)
+    residuals = torch.where(visible, torch.linalg.vector_norm(x - target[ok], dim=-1),
+                            torch.full_like(x[..., 0], float("nan")))
+    errors = np.full(values.shape, np.inf)
+    errors[ok.numpy()] = frame_standard_errors(tree, q[ok], visible, pidx, residual_variance(residuals)).numpy()
+    data = values[:, keep].copy()
+    bridged = {}
+    fitted = np.flatnonzero(ok.numpy())
+    for c, j in enumerate(keep):
+        good = fitted[errors[fitted, j] <= MAX_ERROR]
+        if 0 < len(good) < len(fitted):
+            data[fitted, c] = np.interp(fitted, good, values[good, j])
+        bridged[tree.joint_names[j]] = int(len(fitted) - len(good)) if len(good) else 0
+    return data, bridged
+
+
 def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
     opts = run.options
     options = {k: getattr(opts, k) for k in ("joints", "latent_dim", "order", "kernel", "balance", "rounds",
@@ -274,8 +310,12 @@ def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
 
         names, frames, values = _read_joints_csv(run.out / "joints.csv")
         keep = _gpdm_channels(names, values, joints_summary, opts.joints)
+        data, bridged = _bridge_undetermined(run, values, keep)
+        # a joint its frames' markers leave undetermined in over a quarter of the frames is no channel
+        frequent = [c for c, j in enumerate(keep) if bridged[names[j]] > MAX_BRIDGED * len(data)]
+        keep = [j for c, j in enumerate(keep) if c not in frequent]
+        data = np.delete(data, frequent, axis=1)
         channels = [names[j] for j in keep]
-        data = values[:, keep]
         fitted = np.isfinite(data).all(1)
         runs, rows, start = [], [], None
         for t, good in enumerate(np.append(fitted, False)):
@@ -304,6 +344,7 @@ def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
         write_csv(run.out / "latents.csv", ["frame"] + [f"x{i + 1}" for i in range(latents.shape[1])],
                   ([int(frames[r])] + [repr(float(v)) for v in x] for r, x in zip(rows, latents)))
         summary = {"channels": channels, "frames": int(model.n_frames), "sequences": len(runs),
+                   "bridged_values": bridged,
                    "final_objective": float(history.final_objective), "rounds": int(history.rounds),
                    "wingbeat_frames": wingbeat, "manifold": manifold}
         return ["model.pt", "latents.csv"], summary
