@@ -217,7 +217,7 @@ def load_manifest_file(path) -> dict:
 
 # --------------------------------------------------------------------------- marker trajectories
 
-def _listing(names: Sequence[str], limit: int = 8) -> str:
+def _listing(names: Sequence[str], limit: int = 12) -> str:
     names = list(names)
     shown = ", ".join(names[:limit])
     return shown + (f", ... ({len(names)} in all)" if len(names) > limit else "")

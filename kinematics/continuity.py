@@ -22,7 +22,8 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["frame_observed", "hold_unobserved", "joint_marker_mask", "keep_on_branch", "unwrap_angles"]
+__all__ = ["frame_observed", "hold_unobserved", "joint_marker_mask", "keep_on_branch", "unlimited_revolute",
+           "unwrap_angles"]
 
 
 def joint_marker_mask(tree, pidx: torch.Tensor) -> torch.Tensor:
@@ -38,7 +39,8 @@ def frame_observed(tree, visible: torch.Tensor, pidx: torch.Tensor) -> torch.Ten
     return (visible.to(torch.float64) @ mask) > 0
 
 
-def _unlimited_revolute(tree) -> torch.Tensor:
+def unlimited_revolute(tree) -> torch.Tensor:
+    """``(J,)`` bool: revolute joints without limits (their values are only defined up to whole turns)."""
     revolute = torch.tensor([bool(tree.is_revolute[tree.frame_index(j)]) for j in tree.joint_names],
                             device=tree.lower.device)
     return revolute & ~torch.isfinite(tree.lower) & ~torch.isfinite(tree.upper)
@@ -47,7 +49,7 @@ def _unlimited_revolute(tree) -> torch.Tensor:
 def unwrap_angles(tree, angles: torch.Tensor) -> torch.Tensor:
     """``angles (T, J)`` with each unlimited revolute joint moved by whole turns so that it stays
     within half a turn of its previous fitted frame (NaN rows are passed over)."""
-    free = _unlimited_revolute(tree)
+    free = unlimited_revolute(tree)
     ok = torch.isfinite(angles).all(-1)
     if not bool(free.any()) or int(ok.sum()) < 2:
         return angles

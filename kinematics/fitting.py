@@ -40,7 +40,14 @@ from tqdm.auto import tqdm
 
 from capture.files import write_csv
 
-from .continuity import frame_observed, hold_unobserved, joint_marker_mask, keep_on_branch, unwrap_angles
+from .continuity import (
+    frame_observed,
+    hold_unobserved,
+    joint_marker_mask,
+    keep_on_branch,
+    unlimited_revolute,
+    unwrap_angles,
+)
 from .determination import determine_joints
 from .dh import KinematicTree, listing
 
@@ -407,8 +414,7 @@ def fit_joint_angles(tree: KinematicTree, markers: torch.Tensor, points: Sequenc
 def _angular_distance(tree, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``(..., )`` summed absolute joint differences, whole turns taken out of unlimited revolute joints."""
     diff = a - b
-    free = (torch.tensor([bool(tree.is_revolute[tree.frame_index(j)]) for j in tree.joint_names], device=a.device)
-            & ~torch.isfinite(tree.lower) & ~torch.isfinite(tree.upper))
+    free = unlimited_revolute(tree).to(a.device)
     wrapped = torch.remainder(diff + math.pi, 2 * math.pi) - math.pi
     return torch.where(free, wrapped, diff).abs().sum(-1)
 

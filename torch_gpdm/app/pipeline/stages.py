@@ -346,7 +346,7 @@ def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
         summary = {"channels": channels, "frames": int(model.n_frames), "sequences": len(runs),
                    "bridged_values": bridged,
                    "final_objective": float(history.final_objective), "rounds": int(history.rounds),
-                   "wingbeat_frames": wingbeat, "manifold": manifold}
+                   "wingbeat_frames": wingbeat, "wingbeat_marker": flapping, "manifold": manifold}
         return ["model.pt", "latents.csv"], summary
 
     return run.stage("gpdm", options, {}, work)
@@ -366,7 +366,7 @@ def _frame_rate(run: _Run, markers_summary: dict) -> float | None:
     return None if rate is None else float(rate) / run.options.every
 
 
-def _phases_stage(run: _Run, markers_summary: dict) -> dict:
+def _phases_stage(run: _Run, markers_summary: dict, gpdm_summary: dict) -> dict:
     opts = run.options
     frame_rate = _frame_rate(run, markers_summary)
     options = {"smoothing": opts.phase_smoothing, "min_length": opts.phase_min_length, "frame_rate": frame_rate,
@@ -393,7 +393,8 @@ def _phases_stage(run: _Run, markers_summary: dict) -> dict:
         rows = np.arange(kept[0], kept[-1] + 1)
         speed = speed[rows]
         n = len(speed)
-        flapping, wingbeat = _wingbeat(run)
+        # the wingbeat the gpdm stage found from the full-rate markers
+        flapping, wingbeat = gpdm_summary.get("wingbeat_marker"), gpdm_summary.get("wingbeat_frames")
         wingbeat = wingbeat or dominant_period(speed)  # no flapping marker: the speed's own surge
         smoothing = opts.phase_smoothing if opts.phase_smoothing is not None else \
             (wingbeat / 2 if wingbeat else max(2.0, n / 30))
@@ -500,7 +501,8 @@ def run_pipeline(source, out, options: PipelineOptions | None = None) -> dict:
     run = _Run(out, options)
     started = time.perf_counter()
     steps = [lambda: _markers_stage(run, source, kind), lambda: _joints_stage(run),
-             lambda: _gpdm_stage(run, run.stages["joints"]), lambda: _phases_stage(run, run.stages["markers"]),
+             lambda: _gpdm_stage(run, run.stages["joints"]),
+             lambda: _phases_stage(run, run.stages["markers"], run.stages["gpdm"]),
              lambda: _figures_stage(run, run.stages["gpdm"])]
     bar = None
     if options.progress:
