@@ -8,7 +8,9 @@
 * :class:`MarkerTrajectories`: named 3-D marker trajectories ``(T, M, 3)``, the hand-off from
   capture to ``kinematics``, with its formats: CSV in the layout of the AEML bat data
   (``<marker>_X,<marker>_Y,<marker>_Z`` columns, one row per frame, ``NaN`` or an empty field
-  where a marker is missing, no time column) and NPZ.
+  where a marker is missing, no time column), NPZ, and C3D (the motion-capture labs' format, read
+  and written with ``ezc3d``: labels, point rate, units and occlusions kept); :func:`read_markers`
+  and :func:`write_markers` choose by the file's extension.
 
 ``capture`` sits upstream of the other packages and imports neither (ARCHITECTURE.md), so this
 module is the part of it that ``kinematics`` reads.
@@ -17,6 +19,7 @@ module is the part of it that ``kinematics`` reads.
 from __future__ import annotations
 
 import csv
+import glob
 import io
 import json
 import math
@@ -37,14 +40,22 @@ else:  # Python 3.10: the same parser, as the declared 'tomli' dependency
 __all__ = [
     "MarkerTrajectories",
     "atomic_write",
+    "atomic_write_path",
     "dump_toml",
     "existing_file",
     "load_manifest_file",
     "load_toml",
     "parse_toml",
+    "read_text",
+    "remove_stale_temporaries",
+    "text_stream",
+    "read_markers",
+    "read_markers_c3d",
     "read_markers_csv",
     "write_csv",
     "write_json",
+    "write_markers",
+    "write_markers_c3d",
     "write_markers_csv",
     "write_toml",
 ]
@@ -58,6 +69,22 @@ def existing_file(path) -> Path:
     return path
 
 
+def read_text(path) -> str:
+    """A text file's contents; ``ValueError`` naming the file when it is not UTF-8 (a binary file,
+    or another encoding), instead of the codec's bare message."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{path}: not UTF-8 text (byte {error.start}: {error.reason}); save it as UTF-8, or "
+                         "check that it is the file you meant") from None
+
+
+def text_stream(path) -> io.StringIO:
+    """:func:`read_text` as a stream for ``csv.reader`` (line endings kept, as ``newline=""``)."""
+    return io.StringIO(read_text(path), newline="")
+
+
 # --------------------------------------------------------------------------- atomic output
 
 def _current_umask() -> int:
@@ -66,11 +93,59 @@ def _current_umask() -> int:
     return mask
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return pid > 0  # someone else's process, or a name that is not a pid we wrote
+    return True
+
+
+def remove_stale_temporaries(path) -> list[Path]:
+    """Remove the temporary files that killed writes of ``path`` left beside it
+    (``.<name>.<pid>.<random>.tmp[.ext]`` of a process that no longer runs); the ones removed."""
+    path = Path(path)
+    removed = []
+    for candidate in path.parent.glob(f".{glob.escape(path.name)}.*.tmp*"):
+        pid = candidate.name[len(path.name) + 2:].split(".", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            candidate.unlink(missing_ok=True)
+            removed.append(candidate)
+    return removed
+
+
+def _temporary_beside(path: Path, suffix: str = ".tmp") -> tuple[int, str]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path)
+    # the pid in the name lets a later write tell a dead writer's leftover from a live one's file
+    return tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=suffix, dir=path.parent)
+
+
+def atomic_write_path(path, write) -> Path:
+    """Call ``write(temporary_path)`` (for writers that take a file name), then rename the result
+    into ``path``."""
+    path = Path(path)
+    # keep the extension: some writers (ezc3d) append theirs to a name that lacks it
+    handle, temporary = _temporary_beside(path, suffix=".tmp" + path.suffix)
+    os.close(handle)
+    try:
+        write(temporary)
+        with open(temporary, "rb+") as stream:
+            os.fsync(stream.fileno())
+        os.chmod(temporary, 0o666 & ~_current_umask())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
 def atomic_write(path, write, *, binary: bool = True) -> Path:
     """Call ``write(stream)`` on a temporary file beside ``path``, then rename it into place."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    handle, temporary = _temporary_beside(path)
     try:
         with os.fdopen(handle, "wb" if binary else "w", **({} if binary else {"newline": ""})) as stream:
             write(stream)
@@ -199,7 +274,7 @@ def load_toml(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {path}")
-    return parse_toml(path.read_text(), str(path))
+    return parse_toml(read_text(path), str(path))
 
 
 def load_manifest_file(path) -> dict:
@@ -209,7 +284,7 @@ def load_manifest_file(path) -> dict:
         if not path.is_file():
             raise FileNotFoundError(f"no such file: {path}")
         try:
-            return json.loads(path.read_text())
+            return json.loads(read_text(path))
         except json.JSONDecodeError as error:
             raise ValueError(f"{path}: not valid JSON: {error}") from None
     return load_toml(path)
@@ -236,6 +311,8 @@ class MarkerTrajectories:
         errors: optional ``(T, M, C)`` reprojection errors in pixels (NaN where a camera was not used).
         cameras: the ``C`` camera names of ``errors``.
         source: where the data came from (for messages and reports).
+        unit: the length unit of ``points`` (``"mm"``, ``"cm"``, ``"m"``) when the source says
+            (a C3D file does; a CSV does not: ``None``).
     """
 
     names: list[str]
@@ -245,6 +322,7 @@ class MarkerTrajectories:
     errors: np.ndarray | None = None
     cameras: list[str] = field(default_factory=list)
     source: str = "markers"
+    unit: str | None = None
 
     def __post_init__(self):
         self.names = [str(n) for n in self.names]
@@ -278,7 +356,7 @@ class MarkerTrajectories:
         if errors is not None and names is not self.names:
             errors = errors[:, [self.names.index(n) for n in names]]
         return MarkerTrajectories(list(names), points, self.frames[rows], self.frame_rate, errors,
-                                  list(self.cameras), self.source)
+                                  list(self.cameras), self.source, self.unit)
 
     def select(self, names: Sequence[str]) -> MarkerTrajectories:
         """Only the markers ``names`` (in that order); ``ValueError`` naming unknown ones."""
@@ -296,6 +374,11 @@ class MarkerTrajectories:
 
     def save_csv(self, path) -> Path:
         return write_markers_csv(path, self.names, self.points)
+
+    def save_c3d(self, path, *, frame_rate: float | None = None) -> Path:
+        """C3D (:func:`write_markers_c3d`) at ``frame_rate`` (default :attr:`frame_rate`)."""
+        return write_markers_c3d(path, self.names, self.points, frame_rate=frame_rate or self.frame_rate,
+                                 unit=self.unit, first_frame=int(self.frames[0]) if self.n_frames else 0)
 
     def save_npz(self, path) -> Path:
         payload = {"names": np.array(self.names), "points": self.points, "frames": self.frames,
@@ -353,7 +436,7 @@ def read_markers_csv(path, *, frame_rate: float | None = None) -> MarkerTrajecto
     """A marker CSV written by :func:`write_markers_csv` or AEML's (empty fields and ``NaN`` are
     missing markers; blank lines are skipped); ``ValueError`` naming the line that is not numbers."""
     path = existing_file(path)
-    with open(path, newline="") as stream:
+    with text_stream(path) as stream:
         reader = csv.reader(stream)
         header = [h.strip() for h in next(reader, None) or []]
         if not _is_marker_header(header):
@@ -372,3 +455,109 @@ def read_markers_csv(path, *, frame_rate: float | None = None) -> MarkerTrajecto
     names = [h[:-2] for h in header[::3]]
     points = np.array(rows, dtype=np.float64).reshape(len(rows), len(names), 3)
     return MarkerTrajectories(names, points, frame_rate=frame_rate, source=str(path))
+
+
+# --------------------------------------------------------------------------- C3D
+
+#: C3D point units and their length in metres (the units C3D files state in ``POINT:UNITS``)
+C3D_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+
+
+def _c3d_labels(point: dict, count: int) -> list[str]:
+    """The ``count`` point labels: ``LABELS`` continued by ``LABELS2``, ``LABELS3``, ... (C3D keeps
+    255 a parameter); a blank label becomes ``point<k>``, a repeated one gets ``#2``, ``#3``, ..."""
+    labels: list[str] = []
+    for key in ["LABELS"] + [f"LABELS{k}" for k in range(2, 100)]:
+        if key not in point:
+            break
+        labels += [str(v).strip() for v in point[key]["value"]]
+    labels = (labels + [""] * count)[:count]
+    out, seen = [], {}
+    for k, label in enumerate(labels):
+        label = label or f"point{k + 1}"
+        seen[label] = seen.get(label, 0) + 1
+        out.append(label if seen[label] == 1 else f"{label}#{seen[label]}")
+    return out
+
+
+def read_markers_c3d(path) -> MarkerTrajectories:
+    """A C3D file's 3-D points as :class:`MarkerTrajectories`, in the file's units (``unit``),
+    at its point rate, frames numbered from its first frame; an occluded point (a negative
+    residual, which ``ezc3d`` reads as NaN) is missing. ``ValueError`` for a file that is not C3D."""
+    import ezc3d
+
+    path = existing_file(path)
+    try:
+        content = ezc3d.c3d(str(path))
+    except (RuntimeError, OSError, ValueError, IndexError) as error:  # ezc3d's errors on a bad file
+        raise ValueError(f"{path}: not a readable C3D file ({error})") from None
+    point = content["parameters"]["POINT"]
+    data = np.asarray(content["data"]["points"], dtype=np.float64)  # (4, M, T), homogeneous
+    points = np.ascontiguousarray(data[:3].transpose(2, 1, 0))  # (T, M, 3)
+    residuals = content["data"]["meta_points"]["residuals"]
+    if residuals.size:
+        points[np.asarray(residuals[0]).T < 0] = np.nan
+    points[~np.isfinite(points).all(-1)] = np.nan
+    rate = float(np.ravel(point["RATE"]["value"])[0]) if "RATE" in point else math.nan
+    unit = str(np.ravel(point["UNITS"]["value"])[0]).strip() if "UNITS" in point else ""
+    first = int(content["header"]["points"]["first_frame"])
+    return MarkerTrajectories(_c3d_labels(point, points.shape[1]), points,
+                              frames=first + np.arange(points.shape[0]),
+                              frame_rate=rate if math.isfinite(rate) and rate > 0 else None, source=str(path),
+                              unit=unit or None)
+
+
+def write_markers_c3d(path, names: list[str], points, *, frame_rate: float | None, unit: str | None = None,
+                      first_frame: int = 0) -> Path:
+    """Write ``(T, M, 3)`` points as a C3D file (atomically) at ``frame_rate`` (Hz), with
+    ``POINT:UNITS`` ``unit`` where known; a NaN point is written as occluded (residual -1).
+
+    Raises:
+        ValueError: bad shape, or no frame rate (C3D must state one).
+    """
+    import ezc3d
+
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 3 or points.shape[1:] != (len(names), 3):
+        raise ValueError(f"points must be (T, {len(names)}, 3) for {len(names)} names, got {points.shape}")
+    if frame_rate is None or not (math.isfinite(frame_rate) and frame_rate > 0):
+        raise ValueError(f"{path}: a C3D file needs the frame rate; the markers' is unknown (give one)")
+    content = ezc3d.c3d()
+    content["parameters"]["POINT"]["RATE"]["value"] = [float(frame_rate)]
+    content["parameters"]["POINT"]["LABELS"]["value"] = tuple(str(n) for n in names)
+    if unit:
+        content.add_parameter("POINT", "UNITS", str(unit))
+    occluded = ~np.isfinite(points).all(-1).T  # (M, T)
+    data = np.ones((4, points.shape[1], points.shape[0]))
+    data[:3] = points.transpose(2, 1, 0)
+    data[:3, occluded] = np.nan
+    content["data"]["points"] = data
+    # the standard's occlusion mark, a residual of -1 (ezc3d then writes the point as 0, 0, 0)
+    content["data"]["meta_points"] = {"residuals": np.where(occluded, -1.0, 0.0)[None],
+                                      "camera_masks": np.zeros((7,) + occluded.shape, dtype=bool)}
+    content["header"]["points"]["first_frame"] = int(first_frame)
+    return atomic_write_path(path, lambda temporary: content.write(temporary))
+
+
+def read_markers(path, *, frame_rate: float | None = None) -> MarkerTrajectories:
+    """A marker file by its extension: ``.c3d`` (:func:`read_markers_c3d`; its own rate unless
+    ``frame_rate`` is given), ``.npz`` (:meth:`MarkerTrajectories.load_npz`), else CSV."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".c3d":
+        markers = read_markers_c3d(path)
+        if frame_rate is not None:
+            markers.frame_rate = float(frame_rate)
+        return markers
+    if suffix == ".npz":
+        return MarkerTrajectories.load_npz(path)
+    return read_markers_csv(path, frame_rate=frame_rate)
+
+
+def write_markers(path, markers: MarkerTrajectories) -> Path:
+    """``markers`` to ``path`` in the format of its extension: ``.c3d``, ``.npz``, else CSV."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".c3d":
+        return markers.save_c3d(path)
+    if suffix == ".npz":
+        return markers.save_npz(path)
+    return markers.save_csv(path)

@@ -8,7 +8,7 @@ import re
 import numpy as np
 
 from .motion import MotionData
-from .paths import existing_file
+from .paths import existing_file, read_text
 
 logger = logging.getLogger(__name__)
 
@@ -23,7 +23,7 @@ def read_asf_dofs(path) -> dict[str, list[str]]:
         bones without a ``dof`` line (e.g. ``lhipjoint``) map to ``[]``.
     """
     path = existing_file(path)
-    text = path.read_text()
+    text = read_text(path)
     root = re.search(r"^\s*:root\b(.*?)^\s*:", text, re.DOTALL | re.MULTILINE)
     order = re.search(r"^\s*order\s+([^\n]+)", root.group(1), re.MULTILINE) if root else None
     dofs = {"root": [t.lower() for t in order.group(1).split()] if order else []}
@@ -56,7 +56,7 @@ def load_amc(path, asf=None, *, frame_rate: float = CMU_FRAME_RATE) -> MotionDat
     numbers: list[int] = []
     frames: list[dict[str, list[float]]] = []
     units = "deg"
-    for lineno, raw in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue

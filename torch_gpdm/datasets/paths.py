@@ -15,6 +15,16 @@ def existing_file(path) -> Path:
     return p
 
 
+def read_text(path) -> str:
+    """A text file's contents; ``ValueError`` naming the file when it is not UTF-8."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{path}: not UTF-8 text (byte {error.start}: {error.reason}); save it as UTF-8, or "
+                         "check that it is the file you meant") from None
+
+
 def frame_rows(frames, n: int, source: str) -> np.ndarray:
     """0-based row numbers selected by ``frames`` (``None``, ``slice`` or ``(start, stop)``)."""
     if frames is None:

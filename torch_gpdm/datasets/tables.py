@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .motion import MotionData
-from .paths import existing_file, frame_rows
+from .paths import existing_file, frame_rows, read_text
 
 _AXES = ("_X", "_Y", "_Z")
 
@@ -26,7 +26,7 @@ def read_table(path: Path, delimiter: str | None) -> tuple[list[str] | None, np.
     Blank lines are skipped (as ``numpy.genfromtxt`` does), so data rows are numbered
     consecutively after the header.
     """
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    lines = [ln for ln in read_text(path).splitlines() if ln.strip()]
     if not lines:
         raise ValueError(f"{path}: file is empty")
     if delimiter is None:
@@ -119,6 +119,12 @@ def load_csv(
     )
 
 
+def has_marker_header(path) -> bool:
+    """Whether a table's first line is ``<marker>_X, <marker>_Y, <marker>_Z`` triplets."""
+    first = read_text(path).partition("\n")[0].strip()
+    return is_marker_header([t.strip() for t in first.split(",")])
+
+
 def load_bat_csv(
     path,
     markers: list[str] | None = None,
@@ -149,7 +155,15 @@ def load_bat_csv(
             f"{path}: not a bat marker CSV; expected a header of <marker>_X,<marker>_Y,<marker>_Z "
             f"triplets (use load_csv for plain tables)"
         )
-    available = [h[:-2] for h in header[::3]]
+    return marker_motion([h[:-2] for h in header[::3]], data, str(path), markers=markers, frames=frames, gaps=gaps,
+                         max_gap=max_gap, min_length=min_length, frame_rate=frame_rate)
+
+
+def marker_motion(available: list[str], data: np.ndarray, source: str, *, markers=None, frames=None,
+                  gaps: str = "raise", max_gap: int = 10, min_length: int = 20, frame_rate: float | None = None,
+                  meta: dict | None = None) -> MotionData:
+    """:class:`MotionData` of the ``markers`` (default all) of a marker table ``data (T, 3 M)``
+    (``<marker>_X, _Y, _Z`` columns of the ``available (M,)`` markers), ``frames`` of it, by the gap policy."""
     if markers is None:
         markers = available
     if isinstance(markers, str):
@@ -158,16 +172,16 @@ def load_bat_csv(
     unknown = [m for m in markers if m not in available]
     if unknown:
         raise ValueError(
-            f"{path}: unknown marker(s) {unknown}; available markers: {', '.join(available)}"
+            f"{source}: unknown marker(s) {unknown}; available markers: {', '.join(available)}"
         )
     if len(set(markers)) != len(markers):
-        raise ValueError(f"{path}: markers listed more than once: {markers}")
+        raise ValueError(f"{source}: markers listed more than once: {markers}")
     cols = [3 * available.index(m) + k for m in markers for k in range(3)]
-    rows = frame_rows(frames, data.shape[0], str(path))
+    rows = frame_rows(frames, data.shape[0], source)
     return MotionData.from_array(
-        data[np.ix_(rows, cols)], [header[j] for j in cols], gaps=gaps, max_gap=max_gap,
-        min_length=min_length, source=str(path), frame_rate=frame_rate, frame_index=rows,
-        meta={"markers": markers, "n_file_frames": int(data.shape[0])},
+        data[np.ix_(rows, cols)], [f"{m}{axis}" for m in markers for axis in _AXES], gaps=gaps, max_gap=max_gap,
+        min_length=min_length, source=source, frame_rate=frame_rate, frame_index=rows,
+        meta={"markers": markers, "n_file_frames": int(data.shape[0]), **(meta or {})},
     )
 
 
