@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .files import load_manifest_file
+from .files import load_manifest_file, text_stream
 
 __all__ = ["Board", "BoardDetections", "CharucoBoard", "Checkerboard", "load_board"]
 
@@ -235,7 +235,7 @@ class BoardDetections:
         import csv
 
         out: dict[str, dict[int, list]] = {}
-        with open(path, newline="") as stream:
+        with text_stream(path) as stream:
             for row in csv.DictReader(stream):
                 entry = out.setdefault(row["camera"], {}).setdefault(int(row["frame"]), ([], []))
                 entry[0].append(int(row["corner_id"]))

@@ -119,6 +119,12 @@ class Camera:
         rotation = np.asarray(self.rotation, dtype=np.float64)
         self.rotation = rodrigues(rotation.reshape(3)) if rotation.size == 3 else rotation.reshape(3, 3)
         self.translation = np.asarray(self.translation, dtype=np.float64).reshape(3)
+        for what, values in (("matrix", self.matrix), ("distortions", self.distortions),
+                             ("rotation", self.rotation), ("translation", self.translation)):
+            if not np.isfinite(values).all():
+                raise ValueError(f"camera {self.name}: {what} holds NaN or inf ({np.asarray(values).ravel().tolist()})")
+        if self.size[0] < 1 or self.size[1] < 1:
+            raise ValueError(f"camera {self.name}: size must be positive pixels, got {self.size}")
         if not np.allclose(self.rotation @ self.rotation.T, np.eye(3), atol=1e-6):
             raise ValueError(f"camera {self.name}: rotation is not orthonormal")
 
@@ -285,8 +291,10 @@ class CameraRig:
                           distortions=entry.get("distortions", np.zeros(5)),
                           rotation=entry.get("rotation", np.eye(3)),
                           translation=entry.get("translation", np.zeros(3)), extra=extra)
-        except ValueError as error:
-            raise ValueError(f"{source}: camera {name}: {error}") from None
+        except (ValueError, TypeError) as error:  # TypeError: a table where numbers belong
+            text = str(error)
+            raise ValueError(f"{source}: {text}" if text.startswith(f"camera {name}") else
+                             f"{source}: camera {name}: {text}") from None
 
     @classmethod
     def load(cls, path) -> CameraRig:

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .files import write_csv
+from .files import text_stream, write_csv
 
 __all__ = ["Blobs", "DetectionTable", "MarkerDetector", "iterative_threshold", "median_background"]
 
@@ -349,7 +349,7 @@ class DetectionTable:
             raise FileNotFoundError(f"no such file: {path}")
         table = cls()
         cells: dict[tuple[int, str], list[list[float]]] = {}
-        with open(path, newline="") as stream:
+        with text_stream(path) as stream:
             reader = csv.DictReader(stream)
             missing = set(cls.COLUMNS) - set(reader.fieldnames or [])
             if missing:

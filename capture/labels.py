@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import write_csv
+from .files import text_stream, write_csv
 
 __all__ = ["LABEL_COLUMNS", "read_labels", "write_labels"]
 
@@ -41,7 +41,7 @@ def read_labels(path, cameras: list[str]) -> tuple[list[str], np.ndarray, np.nda
     if not path.is_file():
         raise FileNotFoundError(f"no such label file: {path}")
     entries = []
-    with open(path, newline="") as stream:
+    with text_stream(path) as stream:
         reader = csv.DictReader(stream)
         missing = [c for c in LABEL_COLUMNS if c not in (reader.fieldnames or [])]
         if missing:

@@ -35,13 +35,14 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .errors import VideoError
-from .files import load_manifest_file, write_json, write_toml
+from .files import load_manifest_file, text_stream, write_json, write_toml
 from .sync import SYNC_LOG_NAME, CommandLog
 from .video import VIDEO_SUFFIXES, TimingReport, VideoSource, check_timing, gopro_recordings
 
@@ -163,6 +164,14 @@ class Session:
         self.sync_log_path = self._resolve(sync_log) if sync_log is not None else \
             (default_log if default_log.is_file() else None)
         self._sources: dict[str, VideoSource] | None = None
+        self.manifest_path: Path | None = None  # the manifest it was loaded from, if any
+
+    def input_files(self) -> list[Path]:
+        """Every file the session reads: its manifest, videos, calibration, board and sync log
+        (what a command must never write over)."""
+        files = [self.manifest_path] + [f for c in self.cameras for f in c.files]
+        files += [self.calibration, self.board if isinstance(self.board, Path) else None, self.sync_log_path]
+        return [f for f in files if f is not None]
 
     def _resolve(self, path) -> Path:
         path = Path(path)
@@ -196,7 +205,11 @@ class Session:
                 raise ValueError(f"{path}: cameras[{k}] needs a 'name'")
             name = str(entry["name"])
             if "files" in entry:
-                files = [Path(f) for f in ([entry["files"]] if isinstance(entry["files"], str) else entry["files"])]
+                listed = [entry["files"]] if isinstance(entry["files"], str) else entry["files"]
+                if not isinstance(listed, list) or not listed or not all(isinstance(f, str) and f for f in listed):
+                    raise ValueError(f"{path}: camera {name}: 'files' must be a file name or a list of file names, "
+                                     f"got {entry['files']!r}")
+                files = [Path(f) for f in listed]
             elif "folder" in entry:
                 folder = root / entry["folder"]
                 recordings = gopro_recordings(folder)
@@ -215,10 +228,19 @@ class Session:
                                           entry.get("mirror", "auto")))
             except ValueError as error:
                 raise ValueError(f"{path}: {error}") from None
+        fps = data.get("fps")
+        if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < 1e6):
+            raise ValueError(f"{path}: 'fps' must be a positive number of frames per second, got {fps!r}")
+        for key in ("calibration", "board", "sync_log", "name"):
+            value = data.get(key)
+            if value is not None and not (isinstance(value, str) or (key == "board" and isinstance(value, dict))):
+                raise ValueError(f"{path}: '{key}' must be a {'file name' if key != 'name' else 'string'}, got {value!r}")
         known = {"name", "fps", "calibration", "board", "cameras", "mixed_sizes", "sync_log"}
-        return cls(root, cameras, fps=data.get("fps"), name=data.get("name"), calibration=data.get("calibration"),
-                   board=data.get("board"), mixed_sizes=bool(data.get("mixed_sizes", False)),
-                   meta={k: v for k, v in data.items() if k not in known}, sync_log=data.get("sync_log"))
+        session = cls(root, cameras, fps=fps, name=data.get("name"), calibration=data.get("calibration"),
+                      board=data.get("board"), mixed_sizes=bool(data.get("mixed_sizes", False)),
+                      meta={k: v for k, v in data.items() if k not in known}, sync_log=data.get("sync_log"))
+        session.manifest_path = path
+        return session
 
     @classmethod
     def discover(cls, folder) -> Session:
@@ -306,9 +328,27 @@ class Session:
 
     @property
     def frame_range(self) -> range:
-        """Session frame indices at which every camera has a frame."""
+        """Session frame indices at which every camera has a frame.
+
+        Raises:
+            ValueError: a camera's offset lies past the end of its video (or before its start by
+                more than the video is long): no session frame has that camera.
+        Warns once when the cameras' spans differ, naming the frames that only some cameras cover.
+        """
+        lengths = {c.name: len(self.sources[c.name]) for c in self.cameras}
+        for c in self.cameras:
+            if c.offset >= lengths[c.name] or c.offset <= -lengths[c.name]:
+                raise ValueError(f"session {self.name}: camera {c.name}'s offset {c.offset} lies outside its "
+                                 f"{lengths[c.name]} frames; fix the offset in the manifest (capture offsets)")
         start = max(-c.offset for c in self.cameras)
-        stop = min(len(self.sources[c.name]) - c.offset for c in self.cameras)
+        stop = min(lengths[c.name] - c.offset for c in self.cameras)
+        spans = {c.name: (-c.offset, lengths[c.name] - c.offset) for c in self.cameras}
+        if len(set(spans.values())) > 1 and not getattr(self, "_warned_spans", False):
+            self._warned_spans = True
+            shown = ", ".join(f"{n}: {b - a} frames" for n, (a, b) in spans.items())
+            warnings.warn(f"session {self.name}: the cameras' recordings differ in length ({shown}); only the "
+                          f"{max(stop - max(start, 0), 0)} frames that every camera has are used", UserWarning,
+                          stacklevel=2)
         return range(max(start, 0), max(stop, max(start, 0)))
 
     def __len__(self) -> int:
@@ -406,7 +446,7 @@ def read_timestamps_csv(path, camera_names: list[str] | None = None) -> dict[str
     import csv
 
     rows: dict[str, list[tuple[float, float]]] = {}
-    with open(path, newline="") as stream:
+    with text_stream(path) as stream:
         reader = csv.DictReader(stream)
         fields = reader.fieldnames or []
         cam_key = "cam_id" if "cam_id" in fields else "camera"

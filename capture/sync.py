@@ -43,7 +43,7 @@ except ImportError:  # pragma: no cover - Windows
         pass
 
 from .errors import NoReplyError, PortDisconnectedError, PortNotFoundError, SyncError
-from .files import write_json
+from .files import read_text, write_json
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +124,7 @@ class CommandLog(list):
         if not path.is_file():
             raise FileNotFoundError(f"no sync command log at {path}")
         try:
-            payload = json.loads(path.read_text())
+            payload = json.loads(read_text(path))
             return cls(CommandRecord(**entry) for entry in payload["commands"])
         except (ValueError, KeyError, TypeError) as error:
             raise ValueError(f"{path} is not a sync command log ({error})") from None

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import torch
 
-from capture.files import atomic_write
+from capture.files import atomic_write, text_stream
 
 from .dh import DHJoint, KinematicTree, Link
 from .transforms import angle_scale
@@ -27,7 +27,7 @@ def read_dh_csv(path, *, angle_unit: str = "deg", name: str | None = None,
     are consecutive; without a ``link`` column the table is one serial chain)."""
     path = Path(path)
     scale = angle_scale(angle_unit, str(path))
-    with open(path, newline="") as stream:
+    with text_stream(path) as stream:
         reader = csv.DictReader(stream)
         header = [h.strip() for h in (reader.fieldnames or [])]
         if "name" not in header:

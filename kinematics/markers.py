@@ -9,11 +9,12 @@ by frame instead of dropping frames.
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Mapping, Sequence
 
 import torch
 
-from capture.files import MarkerTrajectories, existing_file, parse_toml
+from capture.files import MarkerTrajectories, existing_file, parse_toml, read_text
 
 from .dh import KinematicTree, listing
 from .skeletons import AEML_BAT_MARKERS
@@ -25,7 +26,7 @@ def load_marker_map(path) -> dict[str, str]:
     """A marker -> point map from JSON (``{"shdR": "shoulder_R", ...}``) or TOML (``shdR =
     "shoulder_R"``, or the same under a ``[markers]`` table)."""
     path = existing_file(path)
-    text = path.read_text()
+    text = read_text(path)
     if path.suffix.lower() == ".toml":
         data = parse_toml(text, str(path))
     else:
@@ -55,6 +56,7 @@ def resolve_markers(tree: KinematicTree, available: Sequence[str], *, markers: S
         ValueError naming markers that are not in the recording, have no mapping or map to a
         point the tree lacks, or when no marker maps to the tree at all.
     """
+    mapping_given = None if mapping is None else dict(mapping)
     mapping = dict(AEML_BAT_MARKERS if mapping is None else mapping)
     points = set(tree.point_names)
 
@@ -82,6 +84,19 @@ def resolve_markers(tree: KinematicTree, available: Sequence[str], *, markers: S
         if not markers:
             raise ValueError(f"none of the recording's markers ({listing(available)}) maps to a point of "
                              f"{tree.name} ({listing(tree.point_names)}); give a marker map")
+    if mapping_given:
+        absent = [m for m in mapping_given if m not in available]
+        foreign = [f"{m} -> {p}" for m, p in mapping_given.items() if p not in points]
+        if foreign:
+            raise ValueError(f"the marker map sends marker(s) to points {tree.name} does not have: {listing(foreign)} "
+                             f"(points: {listing(tree.point_names)})")
+        if absent:
+            warnings.warn(f"the marker map names marker(s) the recording does not have: {listing(absent)} "
+                          f"(markers: {listing(available)}); only {len(markers)} marker(s) are used", UserWarning,
+                          stacklevel=2)
+        if absent and len(markers) < 3:
+            raise ValueError(f"only {len(markers)} marker(s) ({listing(markers)}) map to {tree.name} through the "
+                             "marker map; a pose needs at least 3 (does the map name this recording's markers?)")
     used = [point_of(m) for m in markers]
     repeated = sorted({p for p in used if used.count(p) > 1})
     if repeated:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from capture.files import parse_toml, write_json, write_toml
+from capture.files import parse_toml, read_text, write_json, write_toml
 
 from .dh import DHJoint, KinematicTree, Link, Segment
 from .dh_table import read_dh_csv
@@ -85,6 +85,25 @@ def _check_keys(entry: Mapping, allowed: set, where: str) -> None:
         raise ValueError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))} (allowed: {', '.join(sorted(allowed))})")
 
 
+def _number(value, where: str) -> float:
+    """A number from the file (``inf`` allowed for limits); ``ValueError`` naming the key."""
+    if isinstance(value, bool):
+        raise ValueError(f"{where} must be a number, got {value!r}")
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where} must be a number, got {value!r}") from None
+    if math.isnan(number):
+        raise ValueError(f"{where} is NaN")
+    return number
+
+
+def _triple(value, where: str) -> tuple[float, float, float]:
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 3:
+        raise ValueError(f"{where} must be three numbers, got {value!r}")
+    return tuple(_number(v, where) for v in value)
+
+
 def skeleton_from_dict(data: Mapping, *, source: str = "skeleton", dtype: torch.dtype = torch.float64) -> KinematicTree:
     """Build a tree from the file format (see :func:`skeleton_to_dict`); ``ValueError`` naming
     unknown keys, missing names, missing parents and cycles."""
@@ -110,10 +129,13 @@ def skeleton_from_dict(data: Mapping, *, source: str = "skeleton", dtype: torch.
                 raise ValueError(f"{jwhere}: missing 'name'")
             kind = jentry.get("type", "revolute")
             unit = scale if kind == "revolute" else 1.0
+
+            def number(key: str, default: float, jwhere=jwhere, jentry=jentry) -> float:
+                return _number(jentry.get(key, default), f"{jwhere}: {key}")
+
             joints.append(DHJoint(
-                jentry["name"], kind, float(jentry.get("theta", 0.0)) * scale, float(jentry.get("d", 0.0)),
-                float(jentry.get("a", 0.0)), float(jentry.get("alpha", 0.0)) * scale,
-                float(jentry.get("lower", -math.inf)) * unit, float(jentry.get("upper", math.inf)) * unit,
+                jentry["name"], kind, number("theta", 0.0) * scale, number("d", 0.0), number("a", 0.0),
+                number("alpha", 0.0) * scale, number("lower", -math.inf) * unit, number("upper", math.inf) * unit,
                 jentry.get("convention", "standard")))
         points = {}
         for pname, spec in dict(entry.get("points", {})).items():
@@ -121,8 +143,9 @@ def skeleton_from_dict(data: Mapping, *, source: str = "skeleton", dtype: torch.
                 _check_keys(spec, {"offset", "frame"}, f"{where}: point {pname}")
             points[pname] = spec
         links.append(Link(entry["name"], joints, entry.get("parent"), entry.get("parent_frame"),
-                          tuple(entry.get("origin_xyz", (0.0, 0.0, 0.0))),
-                          tuple(float(v) * scale for v in entry.get("origin_rpy", (0.0, 0.0, 0.0))), points))
+                          _triple(entry.get("origin_xyz", (0.0, 0.0, 0.0)), f"{where}: origin_xyz"),
+                          tuple(v * scale for v in _triple(entry.get("origin_rpy", (0.0, 0.0, 0.0)),
+                                                          f"{where}: origin_rpy")), points))
     segments = []
     for entry in data.get("segments", []):
         _check_keys(entry, _SEGMENT_KEYS, f"{source}: segment")
@@ -151,7 +174,7 @@ def load_skeleton(path, *, dtype: torch.dtype = torch.float64) -> KinematicTree:
     suffix = path.suffix.lower()
     if suffix == ".csv":
         return read_dh_csv(path, dtype=dtype)
-    text = path.read_text()
+    text = read_text(path)
     if suffix == ".json":
         try:
             data = json.loads(text)

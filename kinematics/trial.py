@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from capture.files import MarkerTrajectories
@@ -22,7 +24,7 @@ from .dh import KinematicTree
 from .fitting import JointFit, fit_joint_angles
 from .markers import resolve_markers
 
-__all__ = ["CALIBRATIONS", "TrialFit", "fit_trial"]
+__all__ = ["CALIBRATIONS", "PROPORTION_RANGE", "TrialFit", "fit_trial", "suspect_segments"]
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +43,7 @@ class TrialFit:
     calibration: str
     calibration_cost: list[float]
     seconds: float
+    suspects: dict[str, dict] = field(default_factory=dict)
 
     def report(self) -> dict:
         """The fit's summary plus the calibration (segment lengths measured or scaled)."""
@@ -48,6 +51,7 @@ class TrialFit:
         out["seconds"] = float(self.seconds)
         out["skeleton"] = self.tree.name
         out["calibration"] = self.calibration
+        out["suspect_segments"] = dict(self.suspects)
         if self.calibration != "none":  # lengths came from the markers: the residuals are in their unit
             out["units"] = None
         out["segment_lengths"] = {name: {"length": s.length, "measured": s.measured, "frames": s.frames,
@@ -92,4 +96,32 @@ def fit_trial(tree: KinematicTree, trajectory: MarkerTrajectories, *, markers: S
                                **options)
     seconds = time.perf_counter() - started
     log.info("%s: fitted %d frames in %.2f s", trajectory.source, fit.angles.shape[0], seconds)
-    return TrialFit(fit, tree, lengths, calibration, history, seconds)
+    suspects = suspect_segments(tree, lengths, point_marker)
+    if suspects:
+        shown = "; ".join(f"{name} ({' - '.join(info['markers'])}) is {info['proportion']:.2f} times its share of "
+                          "the skeleton" for name, info in suspects.items())
+        warnings.warn(f"{trajectory.source}: {shown}: a likely swapped or misplaced marker label (a whole-trial "
+                      "swap fits as well as the truth, but not with the body's proportions); check those markers, "
+                      "or leave them out with markers=", UserWarning, stacklevel=2)
+    return TrialFit(fit, tree, lengths, calibration, history, seconds, suspects)
+
+
+#: a measured segment this far from its share of the skeleton (after the skeleton's overall scale) is suspect
+PROPORTION_RANGE = (0.6, 1.6)
+
+
+def suspect_segments(tree: KinematicTree, lengths: Mapping[str, SegmentLength],
+                     point_marker: Mapping[str, str]) -> dict[str, dict]:
+    """Segments whose measured length is out of proportion: ``length / default`` divided by the
+    median of that ratio over the measured segments, outside :data:`PROPORTION_RANGE`. Marker
+    labels swapped over a whole trial keep every distance constant, so the fit's residuals do not
+    show them; the skeleton's proportions do (a humerus ending at the wrist is twice as long).
+    ``{segment: {"proportion", "markers"}}``."""
+    ratios = {k: s.length / s.default for k, s in lengths.items() if s.measured and s.default > 0}
+    if len(ratios) < 3:
+        return {}
+    scale = float(np.median(list(ratios.values())))
+    ends = {segment.name: segment.between for segment in tree.segments}
+    low, high = PROPORTION_RANGE
+    return {name: {"proportion": ratio / scale, "markers": [point_marker.get(p, p) for p in ends.get(name, ())]}
+            for name, ratio in ratios.items() if not low <= ratio / scale <= high}
