@@ -149,7 +149,20 @@ class GPDM(nn.Module):
         # center=False means Y is already mean-subtracted (the original's storage); mean is kept.
         centered = stacked - mean if center else stacked
         spread = centered.std(dim=0) if n_frames > 1 else torch.zeros(data_dim, dtype=dtype, device=device)
-        constant = (spread <= 1e-12 * (1.0 + mean.abs())).nonzero().flatten().tolist()
+        # constant: no spread on the data's own scale (tiny-scale data is not constant, only small)
+        largest = float(spread.max()) if spread.numel() else 0.0
+        constant = ((spread <= 1e-12 * (1.0 + mean.abs())) & (spread <= 1e-9 * largest)).nonzero().flatten().tolist()
+        if X is None and n_frames > 1 and len(constant) == data_dim:
+            raise ValueError(f"every one of the {data_dim} data columns is constant over the {n_frames} frames: "
+                             "there is no motion to model (check the file, or the columns / markers chosen)")
+        if 0 < largest < 1e-6 or largest > 1e8:
+            warnings.warn(
+                f"the data's columns vary by at most {largest:.3g} (standard deviation): the kernels' noise floor and "
+                "initial values assume roughly unit-scale data, so the fit may be poor; rescale the data "
+                "(e.g. to cm, mm or degrees)",
+                UserWarning,
+                stacklevel=2,
+            )
         if constant:
             names = [channels[i] for i in constant] if channels else constant
             warnings.warn(
@@ -296,8 +309,17 @@ class GPDM(nn.Module):
         }
 
     def save(self, path, *, metadata: dict | None = None):
-        """Write a versioned checkpoint atomically; see :mod:`torch_gpdm.checkpoint`."""
-        return checkpoint.write(path, self.config(), self.state_dict(), metadata=metadata)
+        """Write a versioned checkpoint atomically; see :mod:`torch_gpdm.checkpoint`.
+
+        Raises:
+            ValueError: a parameter or buffer holds NaN or inf (a model that could only give NaN).
+        """
+        state = self.state_dict()
+        bad = _non_finite(state)
+        if bad:
+            raise ValueError(f"the model's {', '.join(bad)} hold NaN or inf; not saving a model that cannot predict "
+                             "(refit it, e.g. with a smaller learning step or scaled data)")
+        return checkpoint.write(path, self.config(), state, metadata=metadata)
 
     @classmethod
     def load(cls, path, *, map_location=None) -> GPDM:
@@ -306,6 +328,8 @@ class GPDM(nn.Module):
         payload = checkpoint.read(path)
         try:
             model = cls._rebuild(payload["config"], payload["state"])
+        except CheckpointError as error:
+            raise CheckpointError(f"{path}: {error}") from None
         except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as error:
             raise CheckpointError(f"{path}: checkpoint contents do not rebuild a GPDM ({error})") from error
         model.metadata = dict(payload.get("metadata", {}))
@@ -313,6 +337,8 @@ class GPDM(nn.Module):
 
     @classmethod
     def _rebuild(cls, config: dict, state: dict) -> GPDM:
+        _check_state(config, state)
+        state = {k: v.contiguous() if isinstance(v, torch.Tensor) else v for k, v in state.items()}
         Y, X = state["Y"], state["X"]
         if X.ndim != 2 or X.shape[1] != config["latent_dim"]:
             raise ValueError(f"stored latents have shape {tuple(X.shape)} but the config says q={config['latent_dim']}")
@@ -405,3 +431,37 @@ class GPDM(nn.Module):
             f"N={self.n_frames}, D={self.data_dim}, q={self.latent_dim}, sequences={self.lengths.numel()}, "
             f"order={self.spec.order}, output={self.spec.output}, kernel={self.kernel_name}"
         )
+
+
+def _non_finite(state: dict) -> list[str]:
+    """Names of the floating tensors of ``state`` that hold NaN or inf."""
+    return [name for name, value in state.items() if isinstance(value, torch.Tensor)
+            and value.is_floating_point() and not bool(torch.isfinite(value).all())]
+
+
+def _check_state(config: dict, state: dict) -> None:
+    """``CheckpointError`` for stored tensors that would rebuild a model giving wrong numbers:
+    NaN or inf, a floating type other than the config's, or buffers that disagree in size."""
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError("the state holds something other than tensors")
+    bad = _non_finite(state)
+    if bad:
+        raise CheckpointError(f"{', '.join(bad)} hold NaN or inf; the model would predict NaN")
+    dtype = str(config.get("dtype"))
+    if dtype not in ("float32", "float64"):
+        raise CheckpointError(f"the config's dtype is {dtype!r}; GPDM checkpoints are float32 or float64")
+    odd = [name for name, value in state.items() if value.is_floating_point() and str(value.dtype) != f"torch.{dtype}"]
+    if odd:
+        raise CheckpointError(f"{', '.join(odd)} are stored as {state[odd[0]].dtype}, but the model is {dtype}; "
+                              "the checkpoint was altered")
+    Y, X, mean, lengths = (state.get(k) for k in ("Y", "X", "mean", "lengths"))
+    if Y is None or X is None or mean is None:
+        raise CheckpointError("the state lacks Y, X or mean")
+    stored = [int(n) for n in config.get("lengths", [])]
+    if sum(stored) != Y.shape[0] or X.shape[0] != Y.shape[0]:
+        raise CheckpointError(f"the sequence lengths {stored} (sum {sum(stored)}), data rows {Y.shape[0]} and latent "
+                              f"rows {X.shape[0]} disagree")
+    if lengths is not None and [int(n) for n in lengths.tolist()] != stored:
+        raise CheckpointError(f"the stored sequence lengths {lengths.tolist()} disagree with the config's {stored}")
+    if Y.ndim != 2 or mean.shape != (Y.shape[1],):
+        raise CheckpointError(f"the data mean has shape {tuple(mean.shape)} for data of shape {tuple(Y.shape)}")

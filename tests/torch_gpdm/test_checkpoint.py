@@ -205,3 +205,22 @@ def test_interrupt_leaves_no_temp_file(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         trained(1, "position").save(tmp_path / "model.pt")
     assert os.listdir(tmp_path) == []
+
+
+def test_a_killed_save_leaves_nothing_the_next_save_keeps(tmp_path):
+    import os
+
+    import numpy as np
+
+    from torch_gpdm import GPDM
+
+    rng = np.random.default_rng(0)
+    model = GPDM([rng.normal(size=(20, 4))], latent_dim=2)
+    dead = 2**22 + 4321  # above the default pid_max: no process has it
+    leftover = tmp_path / f".model.pt.{dead}.x1y2z3.tmp"
+    leftover.write_bytes(b"half a checkpoint")
+    live = tmp_path / f".model.pt.{os.getpid()}.a1b2c3.tmp"
+    live.write_bytes(b"being written")
+    model.save(tmp_path / "model.pt")
+    assert not leftover.exists() and live.exists()
+    assert GPDM.load(tmp_path / "model.pt").n_frames == 20
