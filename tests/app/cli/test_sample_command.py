@@ -30,7 +30,8 @@ def test_sample_writes_samples_diagnostics_and_figure(checkpoint, tmp_path, caps
     argv = ["sample", str(checkpoint), "--steps", "6", "--samples", "6", "--chains", "2", "--warmup", "10",
             "--leapfrog", "5", "--out", str(out), "--seed", "3"]
     assert main(argv) == 0
-    assert "sampled 6 trajectories of 6 steps" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "sampled 2 chains x 50 draws of 6 steps" in said and "kept 6 evenly spaced draws" in said
     report = json.loads((out / "diagnostics.json").read_text())
     for key in ("acceptance", "ess_min", "rhat_max", "seconds", "divergences", "latent_spread"):
         assert key in report

@@ -100,3 +100,20 @@ def test_an_out_that_is_a_file_is_named_before_any_work(tmp_path, flight, prior,
     code = main(["track", str(source), "--prior", str(prior[0]), "--skeleton", str(prior[1]), "--out", str(taken)])
     assert code == 2 and "is a file, not a folder" in capsys.readouterr().err
     assert taken.read_text() == "not a folder"
+
+
+def test_a_c3d_file_is_tracked_into_c3d_with_its_rate_and_unit(tmp_path, flight, prior):
+    from capture.files import MarkerTrajectories, read_markers
+
+    points = flight.points.astype(np.float32).astype(np.float64)  # C3D stores float32
+    points[HIDDEN, flight.names.index("t3R")] = np.nan
+    source = tmp_path / "flight.c3d"
+    MarkerTrajectories(flight.names, points, frame_rate=1000.0, unit="cm").save_c3d(source)
+    out = tmp_path / "tracked"
+    assert main(["track", str(source), "--prior", str(prior[0]), "--skeleton", str(prior[1]), "--out", str(out),
+                 "--every", "2"]) == 0
+    tracked = read_markers(out / "markers.c3d")
+    assert (tracked.frame_rate, tracked.unit) == (500.0, "cm")  # every 2nd frame of 1 kHz
+    seen = np.isfinite(points[::2]).all(-1)
+    assert np.array_equal(tracked.points[seen], points[::2][seen].astype(np.float32))
+    assert np.isfinite(tracked.points[HIDDEN.start // 2: HIDDEN.stop // 2, flight.names.index("t3R")]).all()

@@ -17,17 +17,67 @@ def frame_range(text: str | None) -> tuple[int | None, int | None] | None:
     return (start, stop)
 
 
+#: the largest count an option takes (frames, steps, samples): beyond it a run would not fit in memory
+MAX_COUNT = 10_000_000
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+
+
 def positive_int(text: str) -> int:
-    """An integer ``>= 1``."""
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    """An integer ``>= 1`` (and at most :data:`MAX_COUNT`)."""
+    value = _integer(text)
+    if not 1 <= value <= MAX_COUNT:
+        raise argparse.ArgumentTypeError(f"must be a whole number from 1 to {MAX_COUNT:,}, got {text}")
+    return value
+
+
+def nonnegative_int(text: str) -> int:
+    """An integer ``>= 0`` (and at most :data:`MAX_COUNT`)."""
+    value = _integer(text)
+    if not 0 <= value <= MAX_COUNT:
+        raise argparse.ArgumentTypeError(f"must be a whole number from 0 to {MAX_COUNT:,}, got {text}")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    """A finite number ``>= 0``."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
     return value
 
 
 def positive_float(text: str) -> float:
     """A finite number ``> 0``."""
-    value = float(text)
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
+
+
+#: the longest duration an option takes, seconds (a day)
+MAX_SECONDS = 86_400.0
+
+
+def duration(text: str) -> float:
+    """Seconds: a finite number from 0 to :data:`MAX_SECONDS`."""
+    value = nonnegative_float(text)
+    if value > MAX_SECONDS:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_SECONDS:g} s (a day), got {text}")
+    return value
+
+
+def balance(text: str):
+    """The dynamics weight: ``"auto"`` (D/q) or a finite number > 0."""
+    return "auto" if text == "auto" else positive_float(text)

@@ -23,7 +23,8 @@ import time
 from pathlib import Path
 
 from . import capture_rig
-from .arguments import frame_range
+from .arguments import duration, frame_range, nonnegative_int, positive_float, positive_int
+from .outputs import Output, check_outputs, not_binary_output
 
 log = logging.getLogger("torch_gpdm.capture")
 
@@ -130,6 +131,11 @@ def cmd_detect(args) -> int:
     start_time = time.perf_counter()
     try:
         session = Session.load(args.session)
+        out = args.out if args.out is not None else session.root / "detections.csv"
+        report_path = args.report if args.report is not None else out.with_name(out.stem + ".report.json")
+        check_outputs([Output("--out", out, owned=not_binary_output, kind="a text file"),
+                       Output("--report", report_path, owned=not_binary_output, kind="a text file")],
+                      session.input_files())
         try:
             names = args.cameras or session.names
             for name in names:
@@ -171,9 +177,8 @@ def cmd_detect(args) -> int:
                       if n in names} if args.timing else None
         finally:
             session.close()
-    except (CaptureError, KeyError) as error:
+    except (CaptureError, KeyError, ValueError) as error:
         return _error(args, error)
-    out = args.out if args.out is not None else session.root / "detections.csv"
     table.save_csv(out)
     counts = table.counts()
     report = {"session": str(args.session), "output": str(out), "cameras": list(names),
@@ -187,7 +192,6 @@ def cmd_detect(args) -> int:
         report["frame_counts"] = frame_counts
     if timing is not None:
         report["timing"] = timing
-    report_path = args.report if args.report is not None else out.with_name(out.stem + ".report.json")
     write_json(report_path, report)
     print(f"detected {len(table)} markers in {frames} frame sets x {len(names)} cameras "
           f"({', '.join(f'{n}: {counts[n] / max(frames, 1):.1f}/frame' for n in names)}); "
@@ -205,6 +209,12 @@ def _audio_files(items):
     return out
 
 
+def _manifest_to_write(session) -> Path:
+    """Where ``offsets --write`` puts the offsets: the manifest the session came from, in its own
+    format (TOML or JSON); a folder of videos without one gets ``session.toml``."""
+    return session.manifest_path if session.manifest_path is not None else session.root / "session.toml"
+
+
 def cmd_offsets(args) -> int:
     from capture.errors import CaptureError
     from capture.files import write_json
@@ -214,6 +224,10 @@ def cmd_offsets(args) -> int:
     try:
         audio = _audio_files(args.audio)
         session = Session.load(args.session)
+        manifest = _manifest_to_write(session) if args.write else None
+        inputs = [f for f in session.input_files() if manifest is None or f != manifest] + list(audio.values())
+        check_outputs([Output("--report", args.report, owned=not_binary_output, kind="a text file")]
+                      + ([Output("--write", manifest)] if manifest is not None else []), inputs)
         try:
             if args.method == "audio":
                 offsets = offsets_from_audio(session, reference=args.reference, audio=audio or None,
@@ -225,14 +239,13 @@ def cmd_offsets(args) -> int:
                                              progress=args.progress)
         finally:
             session.close()
-    except (CaptureError, argparse.ArgumentTypeError) as error:
+    except (CaptureError, argparse.ArgumentTypeError, ValueError) as error:
         return _error(args, error)
     split = {name: split_offset(value) for name, value in offsets.items()}
-    manifest = None
-    if args.write:
+    if manifest is not None:
         for spec in session.cameras:
             spec.offset, spec.subframe = split[spec.name]
-        manifest = session.save()
+        manifest = session.save(manifest)
     report = {"session": str(args.session), "method": args.method, "reference": args.reference or session.names[0],
               "offsets": {n: {"frames": v, "offset": split[n][0], "subframe": split[n][1]} for n, v in offsets.items()},
               "manifest": None if manifest is None else str(manifest)}
@@ -255,11 +268,11 @@ def register(commands) -> None:
                       help="run against a simulated dongle (pseudo-terminal) instead of PORT")
     sync.add_argument("--action", choices=ACTIONS, default="record",
                       help="what to do (default record: version, clock, power on, warm-up, SY1, wait, SY0)")
-    sync.add_argument("--seconds", type=float, default=10.0, help="recording length (default 10 s)")
-    sync.add_argument("--warmup", type=float, default=3.0, help="wait after power-on (default 3 s)")
+    sync.add_argument("--seconds", type=duration, default=10.0, help="recording length (default 10 s)")
+    sync.add_argument("--warmup", type=duration, default=3.0, help="wait after power-on (default 3 s)")
     sync.add_argument("--no-clock", action="store_true", help="do not set the cameras' clock")
     sync.add_argument("--power-off", action="store_true", help="power the cameras off at the end")
-    sync.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for the reply to '/'")
+    sync.add_argument("--timeout", type=positive_float, default=1.0, help="seconds to wait for the reply to '/'")
     sync.add_argument("--session", type=Path, help="session folder: write the command log there (sync_log.json)")
     sync.add_argument("--log", type=Path, help="command log JSON to write (without --session)")
     sync.add_argument("--report", type=Path, help="JSON report to write")
@@ -272,8 +285,8 @@ def register(commands) -> None:
     offsets.add_argument("--audio", nargs="+", metavar="CAMERA=FILE",
                          help="audio per camera (WAV); default the videos' own tracks (PyAV: "
                               "pip install 'torch-gpdm[video]'; or an ffmpeg executable)")
-    offsets.add_argument("--max-lag", type=float, default=10.0, help="largest audio delay searched, s")
-    offsets.add_argument("--audio-seconds", type=float, metavar="S",
+    offsets.add_argument("--max-lag", type=positive_float, default=10.0, help="largest audio delay searched, s")
+    offsets.add_argument("--audio-seconds", type=positive_float, metavar="S",
                          help="use only the first S seconds of each camera's audio (default: all)")
     offsets.add_argument("--reference", help="camera whose offset is 0 (default: the first)")
     offsets.add_argument("--write", action="store_true", help="write offset and subframe into the manifest")
@@ -285,15 +298,15 @@ def register(commands) -> None:
     detect.add_argument("session", type=Path, help="session folder or manifest")
     detect.add_argument("--out", type=Path, help="detection table CSV (default SESSION/detections.csv)")
     detect.add_argument("--report", type=Path, help="JSON report (default beside --out)")
-    detect.add_argument("--sigma", type=float, default=2.0, help="LoG scale, about the marker radius (px)")
-    detect.add_argument("--min-area", type=int, default=3, help="drop blobs with fewer pixels (default 3)")
-    detect.add_argument("--max-area", type=int, help="drop blobs with more pixels (glare)")
+    detect.add_argument("--sigma", type=positive_float, default=2.0, help="LoG scale, about the marker radius (px)")
+    detect.add_argument("--min-area", type=nonnegative_int, default=3, help="drop blobs with fewer pixels (default 3)")
+    detect.add_argument("--max-area", type=positive_int, help="drop blobs with more pixels (glare)")
     detect.add_argument("--background", choices=("median", "none"), default="median",
                         help="subtract the LoG of a per-camera median background (default) or nothing")
-    detect.add_argument("--background-frames", type=int, default=25,
+    detect.add_argument("--background-frames", type=positive_int, default=25,
                         help="frames spread over the video for the median background (default 25)")
     detect.add_argument("--frames", type=frame_range, help="session frame range START:STOP")
-    detect.add_argument("--every", type=int, default=1, help="every n-th frame set (default 1)")
+    detect.add_argument("--every", type=positive_int, default=1, help="every n-th frame set (default 1)")
     detect.add_argument("--cameras", nargs="+", help="only these cameras")
     detect.add_argument("--timing", action="store_true",
                         help="also report dropped / duplicated frames from the videos' timestamps")

@@ -12,6 +12,9 @@ import logging
 import time
 from pathlib import Path
 
+from .arguments import positive_float, positive_int
+from .outputs import Output, check_outputs, not_binary_output
+
 log = logging.getLogger("torch_gpdm.capture")
 
 
@@ -26,13 +29,19 @@ def cmd_calibrate(args) -> int:
 
     start = time.perf_counter()
     session = Session.load(args.session)
+    out = args.out if args.out is not None else session.root / "calibration.toml"
+    check_outputs([Output("--out", out, owned=not_binary_output, kind="a text file"),
+                   Output("--dlt", args.dlt, owned=not_binary_output, kind="a text file"),
+                   Output("--corners", args.corners, owned=not_binary_output, kind="a text file"),
+                   Output("--report", _report_path(args, Path(out)), owned=not_binary_output, kind="a text file")],
+                  # the session's own calibration is the one output it may replace: that is calibrate's job
+                  [f for f in session.input_files() if f != session.calibration] + [args.board, args.intrinsics])
     try:
         calibration, detections, report = calibrate_session(
             session, board=args.board, intrinsics=args.intrinsics, calibrate_intrinsics_too=args.recalibrate,
             step=args.every, progress=args.progress, reference=args.reference)
     finally:
         session.close()
-    out = args.out if args.out is not None else session.root / "calibration.toml"
     rig = calibration.rig
     if args.world == "board":
         rig = calibration.rig_in_board_frame()
@@ -91,12 +100,23 @@ def cmd_triangulate(args) -> int:
 
     start = time.perf_counter()
     session = Session.load(args.session)
+    text = args.out.suffix.lower() not in (".npz", ".c3d")
+    check_outputs([Output("--out", args.out, owned=not_binary_output if text else None, kind="a text file"),
+                   Output("--npz", args.npz), Output("--report", _report_path(args, args.out),
+                                                      owned=not_binary_output, kind="a text file")],
+                  session.input_files() + [args.calibration, args.labels, args.detections,
+                                           session.root / "detections.csv"])
     try:
         calibration = args.calibration or session.calibration
         if calibration is None:
             raise ValueError(f"session {args.session} names no calibration; run 'capture calibrate' or give "
                              "--calibration")
-        rig = CameraRig.load(calibration).subset(session.names)
+        rig = CameraRig.load(calibration)
+        missing = [n for n in session.names if n not in rig.names]
+        if missing:
+            raise ValueError(f"{calibration} has no camera {', '.join(missing)} of session {session.name} (it has "
+                             f"{', '.join(rig.names)}); calibrate the session's cameras together")
+        rig = rig.subset(session.names)
         if args.labels is not None:
             subframes = {spec.name: spec.subframe for spec in session.cameras}
             result, report = triangulate_labels(rig, args.labels, threshold=args.threshold,
@@ -110,7 +130,11 @@ def cmd_triangulate(args) -> int:
                                                  progress=args.progress)
     finally:
         session.close()
-    if args.out.suffix.lower() == ".npz":
+    if args.out.suffix.lower() == ".c3d":
+        # a calibration from a board is in the board's unit, metres; C3D states it
+        result.unit = result.unit or "m"
+        result.save_c3d(args.out, frame_rate=result.frame_rate or session.fps)
+    elif args.out.suffix.lower() == ".npz":
         result.save_npz(args.out)
     else:
         result.save_csv(args.out)
@@ -135,7 +159,7 @@ def add_subcommands(capture_subparsers) -> None:
                      help="rig TOML with the cameras' intrinsics (default: the session's calibration file)")
     cal.add_argument("--recalibrate", action="store_true", help="calibrate the intrinsics from the board too")
     cal.add_argument("--reference", help="camera whose frame becomes the world (default: best connected)")
-    cal.add_argument("--every", type=int, default=1, help="use every n-th frame set (default 1)")
+    cal.add_argument("--every", type=positive_int, default=1, help="use every n-th frame set (default 1)")
     cal.add_argument("--out", type=Path, help="rig TOML to write (default SESSION/calibration.toml)")
     cal.add_argument("--world", choices=("camera", "board"), default="camera",
                      help="world frame: the reference camera's, or the board's in its best-seen frame")
@@ -152,19 +176,20 @@ def add_subcommands(capture_subparsers) -> None:
     tri = capture_subparsers.add_parser(
         "triangulate", help="3-D marker trajectories from detections (or hand labels) and a calibration")
     tri.add_argument("session", type=Path, help="session folder or manifest")
-    tri.add_argument("--out", type=Path, required=True, help="markers CSV (AEML layout) or .npz to write")
+    tri.add_argument("--out", type=Path, required=True, help="markers to write: CSV (AEML layout), .npz or .c3d")
     tri.add_argument("--calibration", type=Path, help="rig TOML (default: the session's calibration)")
     tri.add_argument("--detections", type=Path,
                      help="detection table CSV from 'capture detect' (default SESSION/detections.csv, "
                           "else markers are detected now)")
     tri.add_argument("--labels", type=Path, help="hand-labelled correspondences (frame,camera,marker,x,y); "
                                                  "skips automatic matching")
-    tri.add_argument("--threshold", type=float, default=3.0, help="largest reprojection error kept, px (default 3)")
-    tri.add_argument("--epipolar-px", type=float, default=3.0, help="largest epipolar distance of a match, px")
-    tri.add_argument("--max-step", type=float,
+    tri.add_argument("--threshold", type=positive_float, default=3.0,
+                     help="largest reprojection error kept, px (default 3)")
+    tri.add_argument("--epipolar-px", type=positive_float, default=3.0, help="largest epipolar distance of a match, px")
+    tri.add_argument("--max-step", type=positive_float,
                      help="largest move of a marker between frames, calibration units (default: from the "
                           "points' frame-to-frame nearest-neighbour distances)")
-    tri.add_argument("--sigma", type=float, default=2.0, help="marker detector scale when detecting now, px")
+    tri.add_argument("--sigma", type=positive_float, default=2.0, help="marker detector scale when detecting now, px")
     tri.add_argument("--npz", type=Path, help="also write the trajectories (with errors) as NPZ")
     tri.add_argument("--report", type=Path, help="JSON report (default beside --out)")
     tri.add_argument("--progress", action="store_true", help="show a progress bar")

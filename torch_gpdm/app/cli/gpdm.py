@@ -18,13 +18,10 @@ from torch_gpdm.kernels import DYNAMICS_KERNELS
 from torch_gpdm.model import GPDM
 from torch_gpdm.training import SCHEDULES, fit
 
-from .arguments import frame_range
+from .arguments import balance, frame_range, nonnegative_float, nonnegative_int, positive_int
+from .outputs import Output, check_outputs, is_checkpoint_file, not_binary_output
 
 log = logging.getLogger("torch_gpdm.cli.gpdm")
-
-def _balance(text: str):
-    return "auto" if text == "auto" else float(text)
-
 
 def _load_data(args) -> MotionData:  # noqa: F821 - documented type
     options = {}
@@ -39,6 +36,8 @@ def _load_data(args) -> MotionData:  # noqa: F821 - documented type
         if args.markers:
             options["markers"] = args.markers
         if args.columns:
+            if suffix == ".c3d":
+                raise ValueError("--columns picks columns of a plain table; choose a C3D file's points with --markers")
             options["columns"] = args.columns
     data = load_motion(args.data, **options)
     if suffix == ".amc" and args.frames is not None:
@@ -88,7 +87,15 @@ def _report(model: GPDM, history, source: str, seconds: float) -> dict:
     return report
 
 
+#: what ``demo --out DIR`` receives
+DEMO_OUTPUTS = ("model.pt", "simulated.csv", "fig2_latent_space.png", "fig3_joint_angles.png", "loss.png",
+                "report.json")
+
+
 def cmd_fit(args) -> int:
+    check_outputs([Output("--out", args.out, owned=is_checkpoint_file, kind="a checkpoint"),
+                   Output("--report", args.report, owned=not_binary_output, kind="a text file")],
+                  [args.data, getattr(args, "asf", None)])
     data = _load_data(args)
     start = time.perf_counter()
     model, history = _fit_model(data.sequences, data.channels, args, progress=args.progress)
@@ -133,6 +140,7 @@ def write_trajectory(path, model: GPDM, latents: torch.Tensor) -> Path:
 
 
 def cmd_simulate(args) -> int:
+    check_outputs([Output("--out", args.out, owned=not_binary_output, kind="a text file")], [args.model])
     model = GPDM.load(args.model)
     if args.samples:
         generator = torch.Generator(device=model.X.device).manual_seed(args.seed)
@@ -151,6 +159,7 @@ def cmd_demo(args) -> int:
 
     quick = bool(os.environ.get("CI")) or args.quick
     out = Path(args.out)
+    check_outputs([Output("--out", out, names=DEMO_OUTPUTS)], [])
     out.mkdir(parents=True, exist_ok=True)
     data = synthetic_bat_flight(n_frames=240 if quick else 400, seed=args.seed)
     args.rounds = min(args.rounds, 15) if quick else args.rounds
@@ -179,41 +188,41 @@ def cmd_demo(args) -> int:
 
 
 def _add_model_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--latent-dim", type=int, default=3, help="latent dimension q (default 3)")
+    parser.add_argument("--latent-dim", type=positive_int, default=3, help="latent dimension q (default 3)")
     parser.add_argument("--order", type=int, choices=(1, 2), default=2, help="dynamics order (default 2)")
     parser.add_argument("--output", choices=("velocity", "position"), default="velocity",
                         help="what the dynamics predict (default velocity)")
     parser.add_argument("--kernel", choices=sorted(DYNAMICS_KERNELS), default="linear+rbf",
                         help="dynamics kernel (default linear+rbf)")
-    parser.add_argument("--balance", type=_balance, default=1.0,
+    parser.add_argument("--balance", type=balance, default=1.0,
                         help="dynamics weight lambda: a number, or 'auto' for D/q (B-GPDM); default 1")
     parser.add_argument("--schedule", choices=SCHEDULES, default="joint", help="optimiser schedule (default joint)")
-    parser.add_argument("--rounds", type=int, default=100, help="outer rounds (default 100)")
-    parser.add_argument("--iterations", type=int, default=10, help="L-BFGS iterations per round (default 10)")
-    parser.add_argument("--tol", type=float, default=1e-9, help="relative improvement per round to stop at")
+    parser.add_argument("--rounds", type=positive_int, default=100, help="outer rounds (default 100)")
+    parser.add_argument("--iterations", type=positive_int, default=10, help="L-BFGS iterations per round (default 10)")
+    parser.add_argument("--tol", type=nonnegative_float, default=1e-9, help="relative improvement per round to stop at")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
 
 
 def register(commands) -> None:
     """Add ``fit``, ``simulate`` and ``demo`` to the ``torch-gpdm`` sub-parsers ``commands``."""
     fit_parser = commands.add_parser("fit", help="fit a GPDM to motion data (AMC, bat CSV, CSV, NPY/NPZ)")
-    fit_parser.add_argument("data", type=Path, help="motion file: .amc, .csv (bat markers or plain), .npy, .npz")
+    fit_parser.add_argument("data", type=Path, help="motion file: .amc, .c3d, .csv (bat markers or plain), .npy, .npz")
     _add_model_options(fit_parser)
     fit_parser.add_argument("--out", type=Path, required=True, help="checkpoint to write (model.pt)")
     fit_parser.add_argument("--report", type=Path, help="JSON report to write")
     fit_parser.add_argument("--gaps", choices=("raise", "split", "interpolate"), default="raise",
                             help="what to do with NaN gaps (CSV/NPY; default raise)")
     fit_parser.add_argument("--frames", type=frame_range, help="frame range START:STOP (0-based)")
-    fit_parser.add_argument("--every", type=int, default=1, help="keep every n-th frame (default 1)")
-    fit_parser.add_argument("--markers", nargs="+", help="bat CSV: markers to use (e.g. shdR elbR wstR)")
+    fit_parser.add_argument("--every", type=positive_int, default=1, help="keep every n-th frame (default 1)")
+    fit_parser.add_argument("--markers", nargs="+", help="bat CSV or C3D: markers to use (e.g. shdR elbR wstR)")
     fit_parser.add_argument("--columns", nargs="+", help="plain CSV: columns to use")
     fit_parser.add_argument("--asf", type=Path, help="AMC: the skeleton's ASF file, for channel names")
     fit_parser.set_defaults(run=cmd_fit)
 
     sim_parser = commands.add_parser("simulate", help="simulate a trained model past its training data")
     sim_parser.add_argument("model", type=Path, help="checkpoint written by 'fit' or 'demo'")
-    sim_parser.add_argument("--steps", type=int, default=200, help="number of new frames (default 200)")
-    sim_parser.add_argument("--samples", type=int, default=0, help="draw this many stochastic trajectories "
+    sim_parser.add_argument("--steps", type=positive_int, default=200, help="number of new frames (default 200)")
+    sim_parser.add_argument("--samples", type=nonnegative_int, default=0, help="draw this many stochastic trajectories "
                             "instead of the mean prediction")
     sim_parser.add_argument("--seed", type=int, default=0, help="seed for --samples")
     sim_parser.add_argument("--out", type=Path, required=True, help="CSV to write")

@@ -1,9 +1,9 @@
-"""``torch-gpdm kinematics fit|skeleton``: joint angles from a marker CSV, and skeleton files.
+"""``torch-gpdm kinematics fit|skeleton``: joint angles from a marker file, and skeleton files.
 
-``fit`` reads an AEML-style marker CSV, pairs markers with the points of a skeleton (built-in
-or a TOML / JSON / DH-CSV file), calibrates it on the recording and writes the joint-angle
-trajectory (CSV) and a JSON report with residuals in the data's units. ``skeleton`` writes a
-built-in skeleton as TOML, JSON or URDF, as a starting point for one's own.
+``fit`` reads a marker file (an AEML-style CSV, NPZ, or C3D with its units), pairs markers with
+the points of a skeleton (built-in or a TOML / JSON / DH-CSV file), calibrates it on the recording
+and writes the joint-angle trajectory (CSV) and a JSON report with residuals in the data's units.
+``skeleton`` writes a built-in skeleton as TOML, JSON or URDF, as a starting point for one's own.
 """
 
 from __future__ import annotations
@@ -11,20 +11,27 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from .arguments import frame_range
+from .arguments import frame_range, nonnegative_float
+from .outputs import Output, check_outputs, not_binary_output
 
 log = logging.getLogger("torch_gpdm.cli.kinematics")
 
 
 def cmd_fit(args) -> int:
-    from capture.files import read_markers_csv
+    from capture.files import read_markers
     from kinematics import resolve_skeleton, save_skeleton
     from kinematics.markers import load_marker_map
     from kinematics.trial import fit_trial
     from torch_gpdm.files import write_json
 
+    skeleton_file = Path(args.skeleton) if Path(args.skeleton).suffix else None
+    check_outputs([Output("--out", args.out, owned=not_binary_output, kind="a text file"),
+                   Output("--report", args.report, owned=not_binary_output, kind="a text file"),
+                   Output("--residuals", args.residuals, owned=not_binary_output, kind="a text file"),
+                   Output("--save-skeleton", args.save_skeleton, owned=not_binary_output, kind="a text file")],
+                  [args.markers_csv, skeleton_file, args.mapping])
     tree = resolve_skeleton(args.skeleton)
-    trajectory = read_markers_csv(args.markers_csv)
+    trajectory = read_markers(args.markers_csv)  # CSV, NPZ or C3D
     if args.frames is not None:
         trajectory = trajectory.rows(*args.frames)
         if trajectory.n_frames == 0:
@@ -34,7 +41,7 @@ def cmd_fit(args) -> int:
                        smoothness=args.smoothness, progress=args.progress)
     report = result.report()
     report["source"] = str(args.markers_csv)
-    report["units"] = args.units or report["units"] or "the marker file's unit"
+    report["units"] = args.units or trajectory.unit or report["units"] or "the marker file's unit"
     report["joints_csv"] = str(args.out)
     revolute = [bool(result.tree.is_revolute[result.tree.frame_index(j)]) for j in result.tree.joint_names]
     result.fit.write_csv(args.out, degrees=args.degrees, revolute=revolute)
@@ -56,6 +63,7 @@ def cmd_skeleton(args) -> int:
     from kinematics import builtin_skeleton, save_skeleton, to_urdf
     from torch_gpdm.files import atomic_write
 
+    check_outputs([Output("--out", args.out, owned=not_binary_output, kind="a text file")], [])
     tree = builtin_skeleton(args.name)
     if args.out.suffix.lower() == ".urdf":
         text = to_urdf(tree)
@@ -71,7 +79,8 @@ def register(commands) -> None:
     sub = parser.add_subparsers(dest="kinematics_command", required=True)
 
     fit = sub.add_parser("fit", help="joint angles from a marker CSV (<marker>_X,_Y,_Z columns, NaN gaps)")
-    fit.add_argument("markers_csv", type=Path, metavar="MARKERS.csv")
+    fit.add_argument("markers_csv", type=Path, metavar="MARKERS",
+                     help="marker file: .csv (AEML layout), .npz or .c3d")
     fit.add_argument("--skeleton", default="bat", help="built-in name (bat, bat-right, bat-wing-R, bat-wing-L) "
                      "or a .toml/.json/.csv skeleton file (default bat)")
     fit.add_argument("--out", type=Path, required=True, help="joint-angle CSV to write")
@@ -81,10 +90,11 @@ def register(commands) -> None:
     fit.add_argument("--mapping", type=Path, help="JSON/TOML marker -> skeleton point map (default: AEML bat names)")
     fit.add_argument("--calibration", choices=("none", "lengths", "constants"), default="constants",
                      help="calibrate segment lengths, or lengths then twists and marker offsets (default)")
-    fit.add_argument("--smoothness", type=float, default=0.0, help="weight of the temporal smoothness pass")
+    fit.add_argument("--smoothness", type=nonnegative_float, default=0.0, help="weight of the temporal smoothness pass")
     fit.add_argument("--frames", type=frame_range, help="frame range START:STOP (0-based rows)")
     fit.add_argument("--degrees", action="store_true", help="write revolute joints in degrees")
-    fit.add_argument("--units", help="the marker file's length unit, for the report (e.g. cm; the files do not say)")
+    fit.add_argument("--units", help="the marker file's length unit, for the report (e.g. cm; a CSV does not say, "
+                     "a C3D does)")
     fit.add_argument("--save-skeleton", type=Path, help="write the calibrated skeleton (.toml or .json)")
     fit.add_argument("--progress", action="store_true", help="show a progress bar")
     fit.set_defaults(run=cmd_fit)

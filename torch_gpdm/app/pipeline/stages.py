@@ -59,6 +59,12 @@ TORSO_DISPLACEMENT = ("body_x", "body_y", "body_z")
 TORSO_POINTS = ("sternum", "lumbar", "shoulder_R", "shoulder_L")
 
 
+#: every file a run writes into its folder (``tracks.csv`` only for a session with a prior)
+RUN_FILES = ("markers.csv", "tracks.csv", "joints.csv", "joints_full.csv", "joints_report.json", "skeleton.json",
+             "model.pt", "latents.csv", "phases.csv", "report.json", "fig2_latent_space.png", "fig3_joint_angles.png",
+             "fig4_flight_phases.png", "loss.png")
+
+
 @dataclass
 class PipelineOptions:
     """Options of every stage (a stage's cache key holds only the options it uses)."""
@@ -66,7 +72,7 @@ class PipelineOptions:
     frames: tuple[int | None, int | None] | None = None  # marker rows START:STOP
     every: int = 1  # model every n-th frame (the joints are fitted at the full rate)
     frame_rate: float | None = None  # Hz of the markers before ``every``; default: the source's
-    length_unit: str = "cm"  # of the markers (AEML files, the synthetic flight and sessions: cm)
+    length_unit: str | None = None  # of the markers; default: the file's (C3D states it), else cm
     synthetic_frames: int = 240
     seed: int = 0
     skeleton: str = "bat"
@@ -154,7 +160,7 @@ def _markers_stage(run: _Run, source, kind: str) -> dict:
                 inputs["prior"] = Path(opts.prior)
 
     def work():
-        from capture.files import MarkerTrajectories, read_markers_csv, write_markers_csv
+        from capture.files import MarkerTrajectories, read_markers, write_markers_csv
 
         summary: dict = {"source": str(source), "kind": kind}
         if kind == "synthetic":
@@ -177,8 +183,13 @@ def _markers_stage(run: _Run, source, kind: str) -> dict:
                                                                            progress=opts.progress)
             trajectory = MarkerTrajectories(names, points, source=str(source))
         else:
-            trajectory = read_markers_csv(source)
-            summary["frame_rate"] = None
+            trajectory = read_markers(source)  # CSV, NPZ or C3D (which states its rate and unit)
+            summary["frame_rate"] = trajectory.frame_rate
+            if trajectory.unit:
+                if opts.length_unit and opts.length_unit != trajectory.unit:
+                    raise ValueError(f"{source} is in {trajectory.unit}, but --length-unit says {opts.length_unit}; "
+                                     "leave --length-unit out for a file that states its unit")
+                summary["length_unit"] = trajectory.unit
         if kind != "synthetic" and opts.frames is not None:
             trajectory = trajectory.rows(*opts.frames)
         names, positions = trajectory.names, trajectory.points
@@ -397,8 +408,9 @@ def _frame_rate(run: _Run, markers_summary: dict) -> float | None:
 def _phases_stage(run: _Run, markers_summary: dict, gpdm_summary: dict) -> dict:
     opts = run.options
     frame_rate = _frame_rate(run, markers_summary)
+    unit = markers_summary.get("length_unit") or opts.length_unit or "cm"
     options = {"smoothing": opts.phase_smoothing, "min_length": opts.phase_min_length, "frame_rate": frame_rate,
-               "length_unit": opts.length_unit}
+               "length_unit": unit}
 
     def work():
         _, frames, _ = _read_joints_csv(run.out / "joints.csv")
@@ -439,7 +451,6 @@ def _phases_stage(run: _Run, markers_summary: dict, gpdm_summary: dict) -> dict:
         on_manifold = np.array([f in label_of for f in latents[:, 0].astype(int)])
         latent_labels = np.array([label_of[f] for f in latents[on_manifold, 0].astype(int)])
         separation = phase_separation(latents[on_manifold, 1:], latent_labels)
-        unit = opts.length_unit
         summary = {"speed_unit": f"{unit}/s" if frame_rate else f"{unit}/frame", "frame_rate": frame_rate,
                    "wingbeat_frames": wingbeat, "wingbeat_marker": flapping,
                    "smoothing_frames": float(smoothing), "min_length_frames": int(min_length),
