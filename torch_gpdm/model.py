@@ -151,6 +151,9 @@ class GPDM(nn.Module):
         spread = centered.std(dim=0) if n_frames > 1 else torch.zeros(data_dim, dtype=dtype, device=device)
         # constant: no spread on the data's own scale (tiny-scale data is not constant, only small)
         largest = float(spread.max()) if spread.numel() else 0.0
+        if not math.isfinite(largest) or largest > 1e100:
+            raise ValueError(f"the data vary by up to {largest:.3g} (standard deviation): too large for the kernels "
+                             "(their squared distances overflow); rescale the data (e.g. to cm, mm or degrees)")
         constant = ((spread <= 1e-12 * (1.0 + mean.abs())) & (spread <= 1e-9 * largest)).nonzero().flatten().tolist()
         if X is None and n_frames > 1 and len(constant) == data_dim:
             raise ValueError(f"every one of the {data_dim} data columns is constant over the {n_frames} frames: "

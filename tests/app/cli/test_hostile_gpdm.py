@@ -148,3 +148,16 @@ def test_unexpected_failures_are_one_line_and_debug_shows_the_traceback(cli, tmp
     assert "--debug" in ran.err
     with pytest.raises(RuntimeError, match="something inside broke"):
         cli("fit", data, "--out", tmp_path / "m.pt", "--debug")
+
+
+def test_values_too_large_for_float64_kernels_are_named(cli, tmp_path):
+    path = tmp_path / "huge.npy"
+    np.save(path, cycle_data() * 1e300)
+    ran = cli("fit", path, "--out", tmp_path / "m.pt", "--rounds", "1")
+    assert ran.refused("too large", "rescale"), ran.err
+
+
+def test_markers_on_a_plain_table_is_named(cli, tmp_path):
+    path = tmp_path / "plain.csv"
+    path.write_text("a,b,c\n" + "\n".join(",".join(f"{v:.4f}" for v in row) for row in cycle_data(dims=3)))
+    assert cli("fit", path, "--markers", "a", "--out", tmp_path / "m.pt").refused("--markers", "--columns")

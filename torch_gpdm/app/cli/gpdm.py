@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 
 from torch_gpdm import __version__
-from torch_gpdm.datasets import load_motion
+from torch_gpdm.datasets import has_marker_header, load_motion
 from torch_gpdm.files import write_csv, write_json
 from torch_gpdm.kernels import DYNAMICS_KERNELS
 from torch_gpdm.model import GPDM
@@ -34,6 +34,9 @@ def _load_data(args) -> MotionData:  # noqa: F821 - documented type
         if args.frames is not None:
             options["frames"] = args.frames
         if args.markers:
+            if suffix != ".c3d" and not (suffix in (".csv", ".tsv", ".txt") and has_marker_header(args.data)):
+                raise ValueError(f"--markers picks markers of a marker file (bat CSV or C3D); {args.data} is not one "
+                                 "(use --columns for a plain table)")
             options["markers"] = args.markers
         if args.columns:
             if suffix == ".c3d":
