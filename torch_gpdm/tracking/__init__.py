@@ -8,6 +8,8 @@ live in :mod:`torch_gpdm.app.measurement`.
   models (a latent-shaped body placed by a base pose), and rigid fits;
 * :mod:`~torch_gpdm.tracking.state`: the state, its propagation, settings and results;
 * :mod:`~torch_gpdm.tracking.filters`: the unscented, iterated and particle filters;
+* :mod:`~torch_gpdm.tracking.refit`: every frame fitted afresh, then the GPDM's step (the
+  one-step predictor that follows real flights where the filters' updates do not);
 * :mod:`~torch_gpdm.tracking.assignment`: labelling detections by the prediction;
 * :mod:`~torch_gpdm.tracking.labelling`: the first frame's labels from the prior's poses.
 """
@@ -16,12 +18,14 @@ from .assignment import Assignment, FrameLabels, assign_detections
 from .filters import IteratedTracker, ParticleTracker, UnscentedTracker
 from .labelling import Located, locate_markers, start_rotations
 from .measurement import PosedMeasurement, fit_rigid, rotation_matrix, weighted_rigid
+from .refit import FrameFits, fit_frames, predict_from_fits
 from .state import StateLayout, TrackerSettings, TrackResult
 from .tracker import METHODS, track
 
 __all__ = [
     "METHODS",
     "Assignment",
+    "FrameFits",
     "FrameLabels",
     "IteratedTracker",
     "Located",
@@ -32,8 +36,10 @@ __all__ = [
     "TrackerSettings",
     "UnscentedTracker",
     "assign_detections",
+    "fit_frames",
     "fit_rigid",
     "locate_markers",
+    "predict_from_fits",
     "rotation_matrix",
     "start_rotations",
     "track",

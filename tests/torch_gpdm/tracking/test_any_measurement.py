@@ -102,3 +102,39 @@ def test_an_unknown_method_is_named(template_flight):
     f = template_flight
     with pytest.raises(ValueError, match="method must be one of"):
         track(f["observed"], f["model"], f["measurement"], method="kalman")
+
+
+def test_refitting_every_frame_reaches_the_least_squares_bound(template_flight):
+    from torch_gpdm.tracking import fit_frames
+
+    f = template_flight
+    before = f["measurement"].reference_rotation.clone()
+    fits = fit_frames(f["observed"], f["measurement"], f["model"].X.detach())
+    assert bool(fits.fitted.all())
+    # each frame's own least-squares fit: the bound of the module docstring
+    assert _rms(fits.markers, f["truth"]) < BOUND
+    assert torch.equal(f["measurement"].reference_rotation, before)  # its scratch use is undone
+
+
+def test_the_refit_prediction_follows_the_dynamics_better_than_constant_velocity(template_flight):
+    from torch_gpdm.tracking import fit_frames, predict_from_fits
+
+    f = template_flight
+    observed, truth = f["observed"], f["truth"]
+    fits = fit_frames(observed, f["measurement"], f["model"].X.detach())
+    predicted = predict_from_fits(fits, f["measurement"], f["model"].motion_prior())
+    assert torch.isnan(predicted[:2]).all() and torch.isfinite(predicted[2:]).all()
+    velocity = 2 * observed[1:-1] - observed[:-2]  # frame t from t-1, t-2: the yardstick
+    assert _rms(predicted[2:], truth[2:]) < 0.7 * _rms(velocity, truth[2:])
+
+
+def test_frames_with_too_few_markers_get_no_fit_and_no_prediction(template_flight):
+    from torch_gpdm.tracking import fit_frames, predict_from_fits
+
+    f = template_flight
+    observed = f["observed"][:8].clone()
+    observed[3, 2:] = float("nan")  # two markers left
+    fits = fit_frames(observed, f["measurement"], f["model"].X.detach())
+    assert fits.fitted.tolist() == [True] * 3 + [False] + [True] * 4
+    predicted = predict_from_fits(fits, f["measurement"], f["model"].motion_prior())
+    assert torch.isnan(predicted[[0, 1, 4, 5]]).all() and torch.isfinite(predicted[[2, 3, 6, 7]]).all()
