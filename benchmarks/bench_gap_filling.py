@@ -2,7 +2,7 @@
 against linear and spline interpolation and PCA gap filling (Gløersen & Federolf 2016).
 
 Leave-one-out over Cynopterus 01-06 (``--trials``): each trial runs through the pipeline
-(``--every 8``, about 120 fps; its joint fit cached in ``--out``), and the prior for trial k is a
+(``--every 8``, about 120 fps; its joint fit cached in ``--out``, one folder per file), and the prior for trial k is a
 GPDM (q=3) on the other trials' joint angles (every joint they all observe but the torso
 displacement, as a prior that places markers needs). In trial k a wingtip (``t3R``; with
 ``--tips``, the three wingtips together) is hidden for one and for two wingbeats from the middle
@@ -25,43 +25,18 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from capture.files import MarkerTrajectories, read_markers_csv
+from capture.files import MarkerTrajectories
 from capture.gapfill import interpolate_gaps, pca_fill
-from kinematics import load_skeleton
-from torch_gpdm import GPDM, fit
 from torch_gpdm.app.marker_tracking import track_marker_trajectories
-from torch_gpdm.app.pipeline.stages import TORSO_DISPLACEMENT, PipelineOptions, run_pipeline
 
 from _common import SHARED_DATA, emit, require
+from _flights import load_flight, train_prior
 
 NAME = "gap_filling"
 DATA = SHARED_DATA / "bat_brown_aeml_kinematics"
 EVERY = 8
 TIPS = ("t3R", "t4R", "t5R")
-
-
-def _joints(run: Path) -> tuple[list[str], np.ndarray]:
-    with open(run / "joints.csv") as stream:
-        names = stream.readline().strip().split(",")[1:]
-    values = np.genfromtxt(run / "joints.csv", delimiter=",", skip_header=1, ndmin=2)[:, 1:]
-    return names, values
-
-
-def _prior(runs: list[Path], rounds: int) -> GPDM:
-    tables = [_joints(r) for r in runs]
-    shared = [n for n in tables[0][0] if n not in TORSO_DISPLACEMENT and all(
-        n in names and np.isfinite(values[:, names.index(n)]).any() and np.ptp(
-            values[np.isfinite(values[:, names.index(n)]), names.index(n)]) > 1e-6 for names, values in tables)]
-    sequences = []
-    for names, values in tables:
-        block = values[:, [names.index(n) for n in shared]]
-        good = np.isfinite(block).all(1)
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], good.astype(int), [0]])))
-        sequences += [torch.as_tensor(block[a:b]) for a, b in zip(edges[::2], edges[1::2]) if b - a > 4]
-    model = GPDM(sequences, latent_dim=3, order=2, kernel="linear+rbf", channels=shared)
-    return fit(model, balance=1.0, rounds=rounds, iterations=10).model
 
 
 def main() -> None:
@@ -72,22 +47,15 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=50, help="training rounds of each prior")
     args = parser.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="bench_gaps_"))
-    runs = {}
-    for trial in args.trials:
-        source = require(DATA / f"BatData_Riskin_Cynopterus_{trial}.csv")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            report = run_pipeline(source, root / f"c{trial}", PipelineOptions(every=EVERY, frame_rate=1000.0))
-        runs[trial] = (root / f"c{trial}", report["stages"]["gpdm"]["wingbeat_frames"])
+    flights = {trial: load_flight(require(DATA / f"BatData_Riskin_Cynopterus_{trial}.csv"), root, frame_rate=1000.0,
+                                  length_unit="cm") for trial in args.trials}
     hidden_names = list(TIPS) if args.tips else ["t3R"]
     totals: dict[tuple[int, str], list[float]] = {}
-    for trial, (run, wingbeat) in runs.items():
+    for trial, flight in flights.items():
         started = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            prior = _prior([r for t, (r, _) in runs.items() if t != trial], args.rounds)
-        tree = load_skeleton(run / "skeleton.json")
-        truth = read_markers_csv(run / "markers.csv").rows(None, None, EVERY)
+        prior = train_prior([f for t, f in flights.items() if t != trial], EVERY, rounds=args.rounds)
+        tree, wingbeat = flight.tree, flight.wingbeat_frames / EVERY
+        truth = flight.markers.rows(None, None, EVERY)
         columns = [truth.names.index(n) for n in hidden_names]
         for beats in (1, 2):
             length = round(beats * wingbeat)

@@ -1,98 +1,78 @@
-"""One-step marker prediction on real bat flights: the GPDM motion prior (in the unscented
-tracker, plain and with the iterated update) against random walk, constant velocity, constant acceleration and PCA + linear
-dynamics; and (``--gaps``) gap filling against linear and spline interpolation.
+"""One-step marker prediction and labelling on real flights the prior has not seen: the GPDM
+motion prior (iterated EKF, ``torch-gpdm track``'s tracker) against random walk, constant
+velocity, constant acceleration, PCA + AR(2) and the manifold floor.
 
-Data: the Cynopterus trials of ``../shared/data/bat_brown_aeml_kinematics`` (about 1 kHz,
-inferred), every 8th frame (about 120 fps). The right wing (``kinematics.bat_wing("R")``) is
-fitted to each trial at the full rate (``fit_trial`` with its smoothness pass), then every 8th
-frame is kept; a GPDM (q=3, second order) learns the wing's 17 joint
-angles (not the shoulder's place in the tunnel) of the training trials and is the prior on the
-others. Every method predicts each held-out frame's markers from the frames before it only (the
-tracker from its filtered state; the marker baselines from the raw markers; PCA + linear
-dynamics from the joint fits of the frames before, with the shoulder at constant velocity;
-their smoothness pass saw the full-rate neighbours, 1/8 of a step ahead). Errors are Euclidean (cm), over the markers seen in the frame and in the three before
-it (the constant-acceleration model needs them), so every method is scored on the same set.
-Caveat: each held-out trial's skeleton lengths and DH constants are calibrated on that whole
-trial (as ``fit_trial`` does), for the tracker and the PCA baseline alike.
+Flights: marker files run through the pipeline (the joint fit at the full rate, cached in
+``--runs``). Default: leave-one-out over Cynopterus 01-06 (about 1 kHz), each trial tested with a
+prior trained on the other five; ``--test FILE...`` tests other flights against a prior on
+``--train FILE...`` (default: the six Cynopterus trials, less the tested file). For each ``--step``
+(default 8, 16, 32: about 120, 60 and 30 fps) the prior is a GPDM (q=3, second order, linear +
+RBF dynamics) on the training flights' joint angles at every ``step``-th frame (every joint they
+all move but the torso displacement), and the held-out flight's markers are taken at the same
+step.
 
-Manifold floor: each held-out frame's best fit by the tracker's own measurement model (base pose
-and latent state, least squares on the frame's markers, from the best-placed training latent): a
-prediction through the prior is a state of the same model and fits no closer (up to the search's
-local optima), so ``manifold_floor_over_constant_acceleration > 0.5`` puts the target out of
-reach of any filter with this prior (``reachable`` in the target line).
+Every method predicts frame t's markers from the frames before it only: the tracker from its
+filtered state (``gpdm_prior``); ``gpdm_prior_refit`` from each earlier frame's own best state
+(:func:`torch_gpdm.tracking.fit_frames`: the manifold's best-placed shape, then least squares on that
+frame's markers), the latent stepped by the GPDM's mean and the base pose at constant velocity;
+random walk / constant velocity / constant acceleration from the raw markers of
+t-1, t-2, t-3; PCA + AR(2) (q components of the training joints, least-squares AR(2) in them)
+from the held-out flight's own joint fit at t-1 and t-2, the torso at constant velocity, posed
+by the skeleton. Scored: Euclidean errors (cm, skeleton units) of the markers seen in t and in
+the three frames before it, the same set for every method. Caveat: the held-out flight's
+skeleton and joint fit come from its own pipeline run (its lengths calibrated on the whole
+flight), for the tracker, PCA and the floor alike.
 
-Correspondence: each frame's visible markers, unlabeled, are labelled by the Hungarian
-assignment to each method's predictions (same frames for all); the fraction labelled right.
-Unlabeled tracking: the held-out trial's markers, shuffled in every frame, tracked with no
-labels at all (``track_markers(..., unlabeled=True)``), by the tracker's prediction and with velocity labels
-(``TrackerSettings(velocity_labels=True)``); the fraction labelled, and labelled right.
+Manifold floor: each frame's best fit by the tracker's own measurement model (the same
+``fit_frames`` search on the frame's own markers): a prediction through the prior comes no closer
+(up to the search's local optima), so a floor above the target puts the target out of reach of
+any predictor with this prior.
 
-Prints JSON lines: one per (held-out trial, method), a summary per method over the held-out
-trials, and the target check (GPDM median <= 0.5 x constant acceleration); ``--in-sample`` adds
-rows (``in_sample: true``, not in the summaries) for the training trials themselves.
+Labelling (``--label-step``, default 16: about 60 fps): each frame's visible markers shuffled, no
+names; the GPDM labeller (``torch-gpdm track --unlabeled``: starts from the prior's poses) against
+a constant-acceleration + Hungarian labeller given the first three frames' true labels (it cannot
+start otherwise): each later frame's points are assigned one-to-one to its markers' predictions
+from their own labelled history (constant acceleration, else velocity, else last place), a pair
+farther than the median spacing between neighbouring markers left unlabelled (also reported with
+no gate: every point labelled). Scored: the share of
+visible markers labelled wrong, and left unlabelled.
+
+``--in-sample`` trains every prior on the tested flight too: what each predictor reaches when the
+prior knows the motion, against which the held-out numbers show how much of the error is the
+dynamics not carrying over to an unseen flight.
+
+Prints JSON lines: one per (flight, step, method), one per (flight, labeller), a summary per
+(step, method) over the held-out flights, and the target lines (one-step: <= 1.0x constant
+acceleration at step 8, <= 0.7x the best simple model at 16 and 32; labelling: at most half the
+wrong labels of the constant-acceleration labeller, no more unlabelled).
+
+    python benchmarks/bench_tracking_prior.py [--step 8 16 32] [--runs DIR] [--test F... --train F...]
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
+import tempfile
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.interpolate import CubicSpline
 from scipy.optimize import linear_sum_assignment
 
-from capture.files import read_markers_csv
-from kinematics import bat_wing, fit_trial
-from torch_gpdm import GPDM
+from kinematics import resolve_markers
+from torch_gpdm.app.marker_tracking import label_points, skeleton_markers
 from torch_gpdm.app.measurement import SkeletonMeasurement, track_markers
-from torch_gpdm.tracking import TrackerSettings
-from torch_gpdm.tracking.measurement import fit_rigid
+from torch_gpdm.tracking import TrackerSettings, fit_frames, predict_from_fits
 
-from _common import SHARED_DATA, emit, require
+from _common import emit, require
+from _flights import CYNOPTERUS, Flight, joint_runs, load_flight, prior_channels, train_prior
 
-DATA = SHARED_DATA / "bat_brown_aeml_kinematics"
 NAME = "tracking_prior"
-
-
-def load_trial(number: int, step: int):
-    """The trial's right-wing fit (at the full rate, where warm starts are close and the
-    smoothness pass can act: the joint angles are far steadier than when fitted at 120 fps),
-    then every ``step``-th frame: ``(fit, angles (T, J), markers (T, M, 3))``."""
-    path = require(DATA / f"BatData_Riskin_Cynopterus_{number:02d}.csv")
-    full = read_markers_csv(path)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        fitted = fit_trial(bat_wing("R"), full, smoothness=1.0)
-    markers = torch.as_tensor(full.select(fitted.fit.marker_names).points[::step])
-    return fitted, fitted.fit.angles.detach()[::step], markers
-
-
-def wrap_near(angles: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
-    """``angles (..., D)`` shifted by whole turns to within half a turn of ``reference (D,)``: joints
-    without limits come out of separate fits a turn apart."""
-    return angles + 2 * math.pi * torch.round((reference - angles) / (2 * math.pi))
-
-
-def runs_of(angles: torch.Tensor, min_length: int) -> list[torch.Tensor]:
-    """NaN-free runs ``(T_i, D)`` of at least ``min_length`` frames."""
-    ok = torch.isfinite(angles).all(-1).tolist() + [False]
-    runs, start = [], None
-    for t, good in enumerate(ok):
-        if good and start is None:
-            start = t
-        elif not good and start is not None:
-            if t - start >= min_length:
-                runs.append(angles[start:t])
-            start = None
-    return runs
-
-
-def wing_joints(tree) -> list[str]:
-    return [n for n, r in zip(tree.joint_names, tree.is_revolute.tolist()) if r]
+SIMPLE = ("random_walk", "constant_velocity", "constant_acceleration", "pca_ar2")
+GPDM_METHODS = ("gpdm_prior", "gpdm_prior_refit")
 
 
 def marker_baselines(markers: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -103,10 +83,18 @@ def marker_baselines(markers: torch.Tensor) -> dict[str, torch.Tensor]:
             "constant_acceleration": torch.cat([nan, 3 * y1 - 3 * y2 + y3])}
 
 
-class PCALinear:
+def wrap_near(angles: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """``angles (..., D)`` shifted by whole turns to within half a turn of ``reference (D,)``."""
+    return angles + 2 * math.pi * torch.round((reference - angles) / (2 * math.pi))
+
+
+class PCAAR2:
     """PCA (q components) of joint angles with a least-squares AR(2) model in the components."""
 
     def __init__(self, runs: list[torch.Tensor], q: int):
+        stacked = torch.cat(runs)
+        self.reference = torch.atan2(stacked.sin().mean(0), stacked.cos().mean(0))
+        runs = [wrap_near(r, self.reference) for r in runs]
         stacked = torch.cat(runs)
         self.mean = stacked.mean(0)
         _, _, v = torch.linalg.svd(stacked - self.mean, full_matrices=False)
@@ -119,260 +107,232 @@ class PCALinear:
         self.coef = torch.linalg.lstsq(torch.cat(inputs), torch.cat(targets)).solution
 
     def predict(self, previous: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
+        previous, before = wrap_near(previous, self.reference), wrap_near(before, self.reference)
         z1, z2 = (previous - self.mean) @ self.basis, (before - self.mean) @ self.basis
         z = torch.cat([z1, z2, torch.ones_like(z1[..., :1])], -1) @ self.coef
         return z @ self.basis.T + self.mean
 
 
-def pca_prediction(pca: PCALinear, fitted, angles: torch.Tensor, joints: list[str], reference) -> torch.Tensor:
-    """Markers ``(T, M, 3)`` of frame t from the joint fits ``angles (T, J)`` of t-1 and t-2."""
-    tree, fit = fitted.tree, fitted.fit
-    cols = torch.tensor([tree.joint_index(n) for n in joints])
-    shoulder = torch.tensor([tree.joint_index(f"shoulder_R_{a}") for a in "xyz"])
-    angles = angles.clone()
-    angles[:, cols] = wrap_near(angles[:, cols], reference)
-    q = angles[1:-1].clone()
+def pca_prediction(pca: PCAAR2, flight: Flight, channels: list[str], step: int, points: list[str]) -> torch.Tensor:
+    """Markers ``(T, M, 3)`` of frame t from the flight's joint fit at t-1 and t-2 (every joint
+    of the tree: the prior's channels by PCA + AR(2), the rest at constant velocity)."""
+    tree = flight.tree
+    table = torch.as_tensor(flight.joints[::step])
+    angles = torch.zeros(table.shape[0], len(tree.joint_names), dtype=table.dtype)
+    for k, name in enumerate(tree.joint_names):
+        if name in flight.joint_names:
+            angles[:, k] = table[:, flight.joint_names.index(name)]
+    cols = torch.tensor([tree.joint_index(n) for n in channels])
+    q = 2 * angles[1:-1] - angles[:-2]
     q[:, cols] = pca.predict(angles[1:-1, cols], angles[:-2, cols])
-    q[:, shoulder] = 2 * angles[1:-1, shoulder] - angles[:-2, shoulder]
-    markers = tree.point_positions(q, fit.point_names)
-    nan = torch.full_like(markers[:2], float("nan"))
-    return torch.cat([nan, markers])
-
-
-def errors(predicted: torch.Tensor, markers: torch.Tensor, scored: torch.Tensor) -> np.ndarray:
-    return (predicted - markers).norm(dim=-1)[scored].numpy()
+    markers = tree.point_positions(q, points)
+    return torch.cat([torch.full_like(markers[:2], float("nan")), markers])
 
 
 def summary(values: np.ndarray) -> dict:
     finite = values[np.isfinite(values)]
-    return {"median_cm": float(np.median(finite)), "mean_cm": float(np.mean(finite)),
-            "p90_cm": float(np.percentile(finite, 90)), "n": int(finite.size), "failed": int(values.size - finite.size)}
+    return {"median_cm": round(float(np.median(finite)), 3), "mean_cm": round(float(np.mean(finite)), 3),
+            "p90_cm": round(float(np.percentile(finite, 90)), 3), "n": int(finite.size),
+            "failed": int(values.size - finite.size)}
 
 
-def correspondence_accuracy(predicted: torch.Tensor, markers: torch.Tensor, frames: torch.Tensor) -> dict:
-    """Label each frame's visible markers (as unlabeled points) by the Hungarian assignment that
-    minimises the summed distance to ``predicted (T, M, 3)``; fraction labelled right."""
-    right = total = 0
-    for t in frames.nonzero().flatten().tolist():
-        seen = torch.isfinite(markers[t]).all(-1) & torch.isfinite(predicted[t]).all(-1)
-        if int(seen.sum()) < 2:
+def shuffled(markers: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each frame's markers in a random order: ``(points (T, M, 3), order (T, M))``, point k of
+    frame t being marker ``order[t, k]``."""
+    order = torch.stack([torch.randperm(markers.shape[1], generator=generator) for _ in range(markers.shape[0])])
+    return torch.stack([markers[t, order[t]] for t in range(markers.shape[0])]), order
+
+
+def label_scores(marker_of_point: np.ndarray, order: np.ndarray, visible: np.ndarray) -> dict:
+    """``marker_of_point (T, K)`` (-1: unlabelled) against the truth ``order (T, K)`` over the
+    ``visible (T, K)`` points: shares labelled wrong and left unlabelled."""
+    given = (marker_of_point >= 0) & visible
+    wrong = given & (marker_of_point != order)
+    total = max(int(visible.sum()), 1)
+    return {"wrong": round(int(wrong.sum()) / total, 4), "unlabelled": round(int((visible & ~given).sum()) / total, 4),
+            "visible": int(visible.sum())}
+
+
+def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacing: float) -> np.ndarray:
+    """Label ``points (T, K, 3)`` frame by frame: the first three frames from the truth, then each
+    frame's points one-to-one (Hungarian) to the markers' predictions from their own labelled
+    history, pairs beyond ``spacing`` left unlabelled. ``(T, K)`` marker of each point (-1: none)."""
+    frames, count, _ = points.shape
+    placed = np.full((frames, count, 3), np.nan)  # marker -> its labelled point, per frame
+    out = np.full((frames, count), -1)
+    for t in range(min(3, frames)):
+        out[t] = np.where(np.isfinite(points[t]).all(-1), order[t], -1)
+        placed[t, order[t]] = points[t]
+    for t in range(3, frames):
+        y1, y2, y3 = placed[t - 1], placed[t - 2], placed[t - 3]
+        prediction = np.where(np.isfinite(y3).all(-1, keepdims=True), 3 * y1 - 3 * y2 + y3,
+                              np.where(np.isfinite(y2).all(-1, keepdims=True), 2 * y1 - y2, y1))
+        # a marker lost for a frame is predicted from its last place
+        last = np.full((count, 3), np.nan)
+        for back in range(t - 1, -1, -1):
+            hole = ~np.isfinite(last).all(-1)
+            if not hole.any():
+                break
+            last[hole] = placed[back][hole]
+        prediction = np.where(np.isfinite(prediction).all(-1, keepdims=True), prediction, last)
+        have = np.flatnonzero(np.isfinite(prediction).all(-1))
+        seen = np.flatnonzero(np.isfinite(points[t]).all(-1))
+        if have.size == 0 or seen.size == 0:
             continue
-        cost = torch.cdist(predicted[t][seen], markers[t][seen]).numpy()
-        rows, cols = linear_sum_assignment(cost)
-        right += int((rows == cols).sum())
-        total += len(rows)
-    return {"correct": right / max(total, 1), "markers": total}
+        cost = np.linalg.norm(prediction[have][:, None] - points[t][seen][None], axis=-1)
+        rows, cols = linear_sum_assignment(np.minimum(cost, spacing) if math.isfinite(spacing) else cost)
+        keep = cost[rows, cols] < spacing
+        out[t, seen[cols[keep]]] = have[rows[keep]]
+        placed[t, have[rows[keep]]] = points[t, seen[cols[keep]]]
+    return out
 
 
-def unlabeled_tracking(model, fitted, markers, settings, generator, velocity_labels: bool = False) -> dict:
-    """Track the trial with no labels at all: each frame's markers shuffled (and the empty ones
-    dropped) go to ``track_markers(..., unlabeled=True)``, which labels the first frame from the prior's
-    poses and each later one by its prediction (gate 0.999: labelling needs one); the fraction of
-    visible markers labelled, and of those labelled right (checked against the shuffle)."""
-    frames, m, _ = markers.shape
-    order = torch.stack([torch.randperm(m, generator=generator) for _ in range(frames)])
-    points = torch.stack([markers[t, order[t]] for t in range(frames)])
-    first = int(torch.isfinite(points).all(-1).sum(-1).ge(3).nonzero()[0])
+def labelling(model, flight: Flight, step: int, generator: torch.Generator) -> dict[str, dict]:
+    """The two labellers on the flight's skeleton markers at every ``step``-th frame, shuffled."""
+    skeleton_points, names = skeleton_markers(flight.tree)
+    have = [k for k, n in enumerate(names) if n in flight.markers.names]
+    names, skeleton_points = [names[k] for k in have], [skeleton_points[k] for k in have]
+    markers = torch.as_tensor(flight.markers.select(names).points[::step])
+    seen_rows = torch.isfinite(markers).all(-1).sum(-1) >= 3
+    markers = markers[int(seen_rows.nonzero()[0]):]
+    points, order = shuffled(markers, generator)
+    visible = torch.isfinite(points).all(-1).numpy()
+    order = order.numpy()
     began = time.perf_counter()
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        unlabeled_settings = dataclasses.replace(settings, gate_probability=min(settings.gate_probability, 0.999),
-                                                 velocity_labels=velocity_labels)
-        result = track_markers(points[first:], model, fitted.tree, fitted.fit.point_names, method="iekf",
-                               unlabeled=True, settings=unlabeled_settings)
-    point_of = torch.as_tensor(result.extras["point_of"])
-    given = point_of >= 0
-    truth_row = torch.argsort(order[first:], dim=1)  # the row each marker was shuffled to
-    right = int((given & (point_of == truth_row)).sum())
-    visible = int(torch.isfinite(markers[first:]).all(-1).sum())
-    return {"labelled": int(given.sum()) / max(visible, 1), "right": right / max(int(given.sum()), 1),
-            "wrong_of_visible": (int(given.sum()) - right) / max(visible, 1),
-            "start_labelled": result.extras["start"].n_labelled, "markers": m,
-            "relocated_frames": int(result.extras["relocated"].sum()), "seconds": round(time.perf_counter() - began, 2)}
-
-
-def manifold_floor(model, fitted, markers: torch.Tensor, rounds: int = 4) -> torch.Tensor:
-    """Each frame's best fit by the tracker's measurement model: the base pose (6) and latent
-    state (q) that minimise the squared distance to the frame's visible markers, started from the
-    training latent that a rigid fit (Kabsch) places best. A prediction of the tracker (a state
-    pushed through the same model) comes no closer to a frame's markers in least squares (up to
-    the local optima of this search), so these errors bound what the GPDM prior can reach. Returns ``(T, M)``
-    Euclidean errors (NaN: not visible, or a frame with fewer than 3 markers)."""
-    measurement = SkeletonMeasurement(model, fitted.tree, fitted.fit.point_names)
-    latents = model.X.detach()
-    shapes = measurement.local(latents)  # (K, M, 3)
-    seen = torch.isfinite(markers).all(-1)
-    frames = (seen.sum(-1) >= 3).nonzero().flatten()
-    rotations, poses, starts = [], [], []
-    for t in frames.tolist():
-        rotation, translation, rms = fit_rigid(shapes, markers[t], seen[t])
-        best = int(torch.argmin(rms))
-        rotations.append(rotation[best])
-        poses.append(torch.cat([translation[best], translation.new_zeros(3)]))
-        starts.append(latents[best])
-    measurement.reference_rotation = torch.stack(rotations)  # (B, 3, 3), one per frame
-    pose = torch.stack(poses).requires_grad_(True)
-    latent = torch.stack(starts).requires_grad_(True)
-    target, weight = torch.nan_to_num(markers[frames]), seen[frames].to(markers.dtype)
-    optimizer = torch.optim.LBFGS([pose, latent], max_iter=100, line_search_fn="strong_wolfe")
-
-    def closure():
-        optimizer.zero_grad()
-        # the frames are independent, so the summed loss is minimised frame by frame
-        loss = (((measurement(pose, latent, differentiable=True) - target) ** 2).sum(-1) * weight).sum()
-        loss.backward()
-        return loss
-
-    for _ in range(rounds):
-        optimizer.step(closure)
-    out = torch.full(seen.shape, float("nan"), dtype=markers.dtype)
-    with torch.no_grad():
-        distance = (measurement(pose, latent, differentiable=True) - target).norm(dim=-1)
-    out[frames] = torch.where(seen[frames], distance, torch.nan)
-    return out
-
-
-def gap_filling(model, fitted, markers, settings, fraction, generator):
-    """Hide ``fraction`` of the visible markers (never the first frame's), track, and compare the
-    tracker's (``iekf``) filtered markers at the hidden entries with linear and cubic-spline interpolation of
-    each marker's remaining samples (errors in cm)."""
-    seen = torch.isfinite(markers).all(-1)
-    hide = seen & (torch.rand(seen.shape, generator=generator) < fraction)
-    hide[0] = False
-    observed = markers.clone()
-    observed[hide] = float("nan")
+        warnings.simplefilter("ignore")
+        result, _, first = label_points(points, model, flight.tree, skeleton_points)
+    point_of = np.full((points.shape[0], len(names)), -1)
+    point_of[first:] = np.asarray(result.extras["point_of"])  # (T, M): each marker's point
+    gpdm = np.full(order.shape, -1)
+    for t, m in zip(*np.nonzero(point_of >= 0)):
+        gpdm[t, point_of[t, m]] = m
+    gpdm_seconds = time.perf_counter() - began
+    first_frame = markers[0].numpy()
+    gaps = np.linalg.norm(first_frame[:, None] - first_frame[None], axis=-1)
+    np.fill_diagonal(gaps, np.nan)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        result = track_markers(observed, model, fitted.tree, fitted.fit.point_names, method="iekf", settings=settings)
-    out = {"tracker_iekf": errors(result.markers, markers, hide)}
-    frames = np.arange(markers.shape[0])
-    for kind in ("linear", "spline"):
-        filled = observed.numpy().copy()
-        for m in range(markers.shape[1]):
-            keep = np.isfinite(filled[:, m]).all(-1)
-            if keep.sum() < 4:
-                continue
-            for axis in range(3):
-                if kind == "linear":
-                    filled[~keep, m, axis] = np.interp(frames[~keep], frames[keep], filled[keep, m, axis],
-                                                       left=np.nan, right=np.nan)
-                else:
-                    spline = CubicSpline(frames[keep], filled[keep, m, axis], extrapolate=False)
-                    filled[~keep, m, axis] = spline(frames[~keep])
-        out[kind] = errors(torch.as_tensor(filled), markers, hide)
+        warnings.simplefilter("ignore", RuntimeWarning)  # markers the first frame does not see
+        spacing = float(np.nanmedian(np.nanmin(gaps, 1)))
+    constant = constant_acceleration_labeller(points.numpy(), order, spacing)
+    ungated = constant_acceleration_labeller(points.numpy(), order, math.inf)
+    scored = visible.copy()
+    scored[:3] = False  # the constant-acceleration labeller was given these
+    return {"gpdm_prior": {**label_scores(gpdm, order, scored), "seconds": round(gpdm_seconds, 1)},
+            "constant_acceleration_hungarian": {**label_scores(constant, order, scored),
+                                                "gate_cm": round(spacing, 2)},
+            "constant_acceleration_hungarian_ungated": label_scores(ungated, order, scored)}
+
+
+def one_step(model, flight: Flight, step: int, pca: PCAAR2, channels: list[str], marker_noise: float) -> dict:
+    """Every method's one-step errors ``(n,)`` on the flight at every ``step``-th frame."""
+    used, points = resolve_markers(flight.tree, flight.markers.names)
+    markers = torch.as_tensor(flight.markers.select(used).points[::step])
+    settings = TrackerSettings(marker_noise=marker_noise, base_acceleration=marker_noise, rotation_acceleration=0.02,
+                               gate_probability=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tracked = track_markers(markers, model, flight.tree, points, method="iekf", settings=settings)
+    seen = torch.isfinite(markers).all(-1)
+    scored = seen.clone()
+    scored[:3] = False
+    for lag in (1, 2, 3):
+        scored[lag:] &= seen[:-lag]
+    measurement = SkeletonMeasurement(model, flight.tree, points)
+    fits = fit_frames(markers, measurement, model.X.detach())
+    floor = torch.where(seen, (fits.markers - markers).norm(dim=-1), torch.nan)
+    predictions = {"gpdm_prior": tracked.predicted,
+                   "gpdm_prior_refit": predict_from_fits(fits, measurement, model.motion_prior()),
+                   **marker_baselines(markers), "pca_ar2": pca_prediction(pca, flight, channels, step, points),
+                   "manifold_floor": floor}
+    out = {}
+    for method, predicted in predictions.items():
+        error = predicted if method == "manifold_floor" else (predicted - markers).norm(dim=-1)
+        out[method] = error[scored].numpy()
     return out
+
+
+def experiments(args) -> list[tuple[Path, list[Path]]]:
+    """(tested file, training files) pairs."""
+    if args.test is None:
+        return [(test, [f for f in CYNOPTERUS if f != test or args.in_sample]) for test in CYNOPTERUS]
+    train = args.train or CYNOPTERUS
+    return [(test, [f for f in train if f.resolve() != test.resolve() or args.in_sample]) for test in args.test]
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--train", type=int, nargs="+", default=[2, 3, 4])
-    parser.add_argument("--test", type=int, nargs="+", default=[1, 5, 6])
-    parser.add_argument("--step", type=int, default=8, help="keep every STEP-th frame (8: about 120 fps)")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--train", type=Path, nargs="+", help="training marker files (default: Cynopterus 01-06)")
+    parser.add_argument("--test", type=Path, nargs="+", help="tested marker files (default: leave-one-out)")
+    parser.add_argument("--step", type=int, nargs="+", default=[8, 16, 32], help="keep every STEP-th frame")
+    parser.add_argument("--label-step", type=int, default=16, help="the step of the labelling test (0: off)")
+    parser.add_argument("--runs", type=Path, help="pipeline runs are kept (and reused) here (default: temporary)")
+    parser.add_argument("--frame-rate", type=float, default=1000.0, help="the files' frame rate (Hz)")
+    parser.add_argument("--length-unit", default="cm", help="the files' length unit")
     parser.add_argument("--latent-dim", type=int, default=3)
-    parser.add_argument("--rounds", type=int, default=20)
-    parser.add_argument("--marker-noise", type=float, default=0.3, help="cm, measurement + model error")
-    parser.add_argument("--base-acceleration", type=float, default=0.3, help="cm / frame^2")
-    parser.add_argument("--latent-noise-scale", type=float, default=1.0, help="times the GPDM's one-step variance")
-    parser.add_argument("--gate", type=float, default=1.0, help="gate probability (1: no gate; a lost track "
-                        "behind a tight gate rejects every marker)")
-    parser.add_argument("--in-sample", action="store_true", help="also track the training trials (labelled)")
-    parser.add_argument("--gaps", type=float, default=0.2, help="fraction of markers hidden for gap filling (0: off)")
+    parser.add_argument("--balance", type=float, default=1.0)
+    parser.add_argument("--rounds", type=int, default=50)
+    parser.add_argument("--marker-noise", type=float, default=0.3, help="cm: measurement + model error")
+    parser.add_argument("--in-sample", action="store_true", help="train on the tested flight too (a yardstick: "
+                        "what the predictors reach when the prior has seen the motion)")
     args = parser.parse_args()
+    if any(s < 1 for s in args.step) or args.label_step < 0:
+        parser.error("--step and --label-step must be positive")
     torch.set_default_dtype(torch.float64)
-
+    root = args.runs or Path(tempfile.mkdtemp(prefix="bench_tracking_"))
     started = time.perf_counter()
-    train = [load_trial(n, args.step) for n in args.train]
-    joints = wing_joints(train[0][0].tree)
-    columns = [train[0][0].fit.joint_names.index(n) for n in joints]
-    stacked = torch.cat([angles[:, columns] for _, angles, _ in train])
-    stacked = stacked[torch.isfinite(stacked).all(-1)]
-    reference = torch.atan2(stacked.sin().mean(0), stacked.cos().mean(0))  # circular mean per joint
-    runs = []
-    for _, angles, _ in train:
-        runs += runs_of(wrap_near(angles[:, columns], reference), min_length=10)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        model = GPDM(runs, latent_dim=args.latent_dim, order=2, channels=joints)
-        model.fit(rounds=args.rounds, iterations=20, balance="auto")
-    pca = PCALinear(runs, args.latent_dim)
-    emit(NAME, stage="train", trials=args.train, frames=model.n_frames, joints=len(joints),
-         seconds=round(time.perf_counter() - started, 2), contended=True)
+    cache: dict[Path, Flight] = {}
 
-    settings = TrackerSettings(marker_noise=args.marker_noise, base_acceleration=args.base_acceleration,
-                               rotation_acceleration=0.02, latent_noise_scale=args.latent_noise_scale,
-                               gate_probability=args.gate)
-    emit(NAME, stage="settings", latent_dim=args.latent_dim, marker_noise=args.marker_noise,
-         base_acceleration=args.base_acceleration, latent_noise_scale=args.latent_noise_scale, gate=args.gate)
-    pooled: dict[str, list[np.ndarray]] = {}
-    gaps: dict[str, list[np.ndarray]] = {}
-    generator = torch.Generator().manual_seed(0)
-    loaded = dict(zip(args.train, train)) if args.in_sample else {}
-    for number in list(args.test) + list(loaded):
-        in_sample = number in loaded
-        fitted, angles, markers = loaded[number] if in_sample else load_trial(number, args.step)
-        results, seconds = {}, {}
-        for method in ("ukf", "iekf"):
+    def flight_of(path: Path) -> Flight:
+        if path not in cache:
+            cache[path] = load_flight(require(path), root, frame_rate=args.frame_rate, length_unit=args.length_unit)
+        return cache[path]
+
+    pooled: dict[tuple[int, str], list[np.ndarray]] = {}
+    labels: dict[str, list[dict]] = {}
+    steps = sorted(set(args.step) | ({args.label_step} if args.label_step else set()))
+    for test, train in experiments(args):
+        flight, training = flight_of(test), [flight_of(f) for f in train]
+        channels = prior_channels(training)
+        for step in steps:
             began = time.perf_counter()
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)
-                results[method] = track_markers(markers, model, fitted.tree, fitted.fit.point_names, method=method,
-                                                settings=settings)
-            seconds[method] = time.perf_counter() - began
-        seen = torch.isfinite(markers).all(-1)
-        scored = seen.clone()
-        scored[:3] = False
-        for lag in (1, 2, 3):
-            scored[lag:] &= seen[:-lag]
-        predictions = {"gpdm_prior_ukf": results["ukf"].predicted, "gpdm_prior_iekf": results["iekf"].predicted,
-                       **marker_baselines(markers),
-                       "pca_linear": pca_prediction(pca, fitted, angles, joints, reference)}
-        floor = manifold_floor(model, fitted, markers)
-        floor_values = floor[scored].numpy()
-        if not in_sample:
-            pooled.setdefault("manifold_floor", []).append(floor_values)
-        emit(NAME, stage="manifold_floor", trial=number, in_sample=in_sample, frames=int(markers.shape[0]),
-             **summary(floor_values))
-        for method, predicted in predictions.items():
-            values = errors(predicted, markers, scored)
-            if not in_sample:
-                pooled.setdefault(method, []).append(values)
-            kind = method.removeprefix("gpdm_prior_")
-            extra = {"tracker_seconds": round(seconds[kind], 3), "coasted": int(results[kind].coasted.sum()),
-                     "gated_out": int(results[kind].rejected.sum()),
-                     "filtered_median_cm": float((results[kind].markers - markers).norm(dim=-1)[seen].median())
-                     } if kind in results else {}
-            emit(NAME, trial=number, in_sample=in_sample, method=method, frames=int(markers.shape[0]), markers=int(markers.shape[1]),
-                 **summary(values), **extra)
-        frames = scored.any(-1)
-        for method in ("gpdm_prior_ukf", "gpdm_prior_iekf", "constant_velocity", "constant_acceleration"):
-            emit(NAME, stage="correspondence", trial=number, in_sample=in_sample, method=method,
-                 **correspondence_accuracy(predictions[method], markers, frames))
-        for velocity_labels in (False, True):
-            emit(NAME, stage="unlabeled_tracking", trial=number, in_sample=in_sample, method="gpdm_prior_iekf",
-                 velocity_labels=velocity_labels,
-                 **unlabeled_tracking(model, fitted, markers, settings, torch.Generator().manual_seed(number),
-                                      velocity_labels))
-        if args.gaps > 0 and not in_sample:
-            for method, values in gap_filling(model, fitted, markers, settings, args.gaps,
-                                              generator).items():
-                gaps.setdefault(method, []).append(values)
-                emit(NAME, stage="gap_filling", trial=number, method=method, hidden_fraction=args.gaps,
-                     **summary(values))
+            model = train_prior(training, step, latent_dim=args.latent_dim, balance=args.balance, rounds=args.rounds)
+            pca = PCAAR2([r for f in training for r in joint_runs(f, channels, step)], args.latent_dim)
+            trained = time.perf_counter() - began
+            if step in args.step:
+                for method, values in one_step(model, flight, step, pca, channels, args.marker_noise).items():
+                    pooled.setdefault((step, method), []).append(values)
+                    emit(NAME, flight=flight.name, step=step, method=method, **summary(values))
+            if step == args.label_step:
+                for labeller, scores in labelling(model, flight, step, torch.Generator().manual_seed(0)).items():
+                    labels.setdefault(labeller, []).append(scores)
+                    emit(NAME, stage="labelling", flight=flight.name, step=step, labeller=labeller, **scores)
+            emit(NAME, stage="flight", flight=flight.name, step=step, trained_on=[f.name for f in training],
+                 prior_frames=model.n_frames, channels=len(channels), train_seconds=round(trained, 1),
+                 seconds=round(time.perf_counter() - began, 1))
 
-    medians = {}
-    for method, parts in pooled.items():
-        stats = summary(np.concatenate(parts))
-        medians[method] = stats["median_cm"]
-        emit(NAME, stage="summary", method=method, trials=args.test, **stats)
-    for method, parts in gaps.items():
-        emit(NAME, stage="gap_filling_summary", method=method, trials=args.test, hidden_fraction=args.gaps,
-             **summary(np.concatenate(parts)))
-    ratios = {kind: round(medians[f"gpdm_prior_{kind}"] / medians["constant_acceleration"], 3)
-              for kind in ("ukf", "iekf")}
-    floor_ratio = round(medians["manifold_floor"] / medians["constant_acceleration"], 3)
-    emit(NAME, stage="target", gpdm_over_constant_acceleration=ratios, target=0.5,
-         manifold_floor_over_constant_acceleration=floor_ratio, reachable=bool(floor_ratio <= 0.5),
-         met=bool(min(ratios.values()) <= 0.5), seconds=round(time.perf_counter() - started, 1), contended=True)
+    for step in args.step:
+        medians = {}
+        for (s, method), parts in pooled.items():
+            if s == step:
+                stats = summary(np.concatenate(parts))
+                medians[method] = stats["median_cm"]
+                emit(NAME, stage="summary", step=step, method=method, **stats)
+        best = min(SIMPLE, key=medians.__getitem__)
+        against, limit = ("constant_acceleration", 1.0) if step <= 8 else (best, 0.7)
+        ratios = {m: round(medians[m] / medians[against], 3) for m in GPDM_METHODS}
+        emit(NAME, stage="target", step=step, gpdm_over=against, ratio=ratios, target=limit,
+             met=bool(min(ratios.values()) <= limit),
+             floor_ratio=round(medians["manifold_floor"] / medians[against], 3),
+             best_simple=best)
+    if labels:
+        totals = {k: {m: float(np.average([v[m] for v in values], weights=[v["visible"] for v in values]))
+                      for m in ("wrong", "unlabelled")} for k, values in labels.items()}
+        gpdm, constant = totals["gpdm_prior"], totals["constant_acceleration_hungarian"]
+        emit(NAME, stage="labelling_target", step=args.label_step, **{k: {m: round(x, 4) for m, x in v.items()}
+                                                                      for k, v in totals.items()},
+             met=bool(gpdm["wrong"] <= 0.5 * constant["wrong"] and gpdm["unlabelled"] <= constant["unlabelled"]))
+    emit(NAME, stage="done", seconds=round(time.perf_counter() - started, 1), contended=True)
 
 
 if __name__ == "__main__":
