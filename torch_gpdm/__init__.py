@@ -3,9 +3,10 @@
 Trains on any ``(T, D)`` sequences; its core knows nothing of cameras or skeletons
 (ARCHITECTURE.md). The building blocks (``kernels``, ``gram``, ``dynamics``, ``linalg``,
 ``constraints``, ``errors``, ``files``), the model (``model``, with ``fit``, ``predict`` and the
-``checkpoint`` format), ``datasets``, the generic samplers (``mcmc``), the GPDM's sampling
-(``sampling``), the motion prior for tracking (``tracking``) and ``plotting``; ``app`` ties the
-packages together (skeleton and camera measurement models, pipeline, command line).
+``checkpoint`` format), missing entries of new sequences (``reconstruct``), ``datasets``, the
+generic samplers (``mcmc``), the GPDM's sampling (``sampling``), the motion prior for tracking
+(``tracking``) and ``plotting``; ``app`` ties the packages together (skeleton and camera
+measurement models, pipeline, command line).
 """
 
 from .dynamics import resolve_balance
@@ -14,6 +15,7 @@ from .kernels import LinearKernel, LinearRBFKernel, RBFKernel
 from .mcmc import HMC, run_hmc
 from .model import GPDM
 from .predict import MotionPrior, ObservationMap, mean_trajectory, project, simulate
+from .reconstruct import Reconstruction, reconstruct_missing
 from .sampling import TrajectoryTarget, sample_trajectories
 from .training import FitHistory, FitResult, fit
 
@@ -33,11 +35,13 @@ __all__ = [
     "NotPositiveDefiniteError",
     "ObservationMap",
     "RBFKernel",
+    "Reconstruction",
     "TrajectoryTarget",
     "__version__",
     "fit",
     "mean_trajectory",
     "project",
+    "reconstruct_missing",
     "resolve_balance",
     "run_hmc",
     "sample_trajectories",

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from .amc import CMU_FRAME_RATE, load_amc, read_asf_dofs
 from .c3d import load_c3d
+from .cmu35 import load_cmu35
 from .gaps import GAP_POLICIES
 from .motion import MotionData
 from .paths import existing_file
@@ -35,6 +36,7 @@ __all__ = [
     "load_array",
     "load_bat_csv",
     "load_c3d",
+    "load_cmu35",
     "load_csv",
     "load_motion",
     "read_asf_dofs",

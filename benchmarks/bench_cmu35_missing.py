@@ -1,0 +1,88 @@
+"""The published CMU-35 missing-data benchmark (``../shared/docs/cmu35-missing-data.md``).
+
+Protocol check: the two nearest-neighbour rows, which a correct representation and error code
+reproduce to the printed digits. Then the GPDM: trained (exact, q=3, second order, linear+RBF,
+``--rounds``) on the 31 training sequences, standardised; the hidden columns of test rows 63-124
+reconstructed by fitting the test sequence's latents to what is observed under the dynamics
+(:func:`torch_gpdm.reconstruct.reconstruct_missing`), and scored like every row (SC, RA). Prints one
+JSON line per (method, part) with the published values beside, and ``--save DIR`` writes the
+GPDM's reconstructed hidden entries as ``leg.npy`` (62 x 7) and ``body.npy`` (62 x 30), radians,
+in the benchmark's column order.
+
+    python benchmarks/bench_cmu35_missing.py [--rounds 50] [--save DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torch_gpdm import GPDM, fit
+from torch_gpdm.datasets.cmu35 import (
+    FIRST_HIDDEN_ROW,
+    HIDDEN,
+    NEAREST_NEIGHBOUR_DIGITS,
+    PUBLISHED,
+    angle_errors,
+    load_cmu35,
+    nearest_neighbour,
+)
+from torch_gpdm.reconstruct import reconstruct_missing
+
+from _common import SHARED_DATA, emit, require
+
+NAME = "cmu35_missing"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=50, help="training rounds of the GPDM (10 L-BFGS steps each)")
+    parser.add_argument("--latent-dim", type=int, default=3)
+    parser.add_argument("--save", type=Path, help="folder for leg.npy and body.npy (the GPDM's hidden entries)")
+    args = parser.parse_args()
+    torch.set_default_dtype(torch.float64)
+    bench = load_cmu35(require(SHARED_DATA / "cmu_mocap_walk" / "cmu35WalkJog.mat").parent)
+    truth = bench.test[FIRST_HIDDEN_ROW:]
+    for space, method in (("standardised", "nearest neighbour, standardised space"),
+                          ("angle", "nearest neighbour, angle space")):
+        for part, hidden in HIDDEN.items():
+            errors = angle_errors(truth[:, hidden], nearest_neighbour(bench, part, space), hidden, bench.scale)
+            digits = NEAREST_NEIGHBOUR_DIGITS[space][part]
+            emit(NAME, method=method, part=part, SC=round(errors["SC"], 3), RA=round(errors["RA"], 3),
+                 published={"SC": digits[0], "RA": digits[1]},
+                 reproduced=bool((round(errors["SC"], 3), round(errors["RA"], 3)) == digits))
+
+    mean, sd = bench.mean, bench.sd
+    began = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        model = GPDM([torch.as_tensor((s - mean) / sd) for s in bench.train], latent_dim=args.latent_dim, order=2,
+                     kernel="linear+rbf")
+        result = fit(model, balance=1.0, rounds=args.rounds, iterations=10)
+    trained = time.perf_counter() - began
+    emit(NAME, stage="train", frames=model.n_frames, dims=model.data_dim, rounds=result.rounds,
+         seconds=round(trained, 1), contended=True)
+    standardised = (bench.test - mean) / sd
+    for part, hidden in HIDDEN.items():
+        observed = standardised.copy()
+        observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
+        began = time.perf_counter()
+        filled = reconstruct_missing(result.model, observed).filled.numpy()
+        predicted = filled[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
+        errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+        best = min(v[part][0] for k, v in PUBLISHED.items())
+        emit(NAME, method=f"GPDM q={args.latent_dim} (exact)", part=part, SC=round(errors["SC"], 3),
+             RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best),
+             seconds=round(time.perf_counter() - began, 1))
+        if args.save:
+            args.save.mkdir(parents=True, exist_ok=True)
+            np.save(args.save / f"{part}.npy", predicted)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,69 @@
+"""Missing entries of a new sequence filled through a trained GPDM (``reconstruct_missing``).
+
+Truth made independently: a loop in 2-D pushed through a fixed random map into 6 channels, the
+training sequence and a new one (other phase, other noise). Yardsticks that do not use the GPDM:
+the training mean of each hidden column, and the nearest training frame over the observed columns."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from torch_gpdm import GPDM
+from torch_gpdm.reconstruct import reconstruct_missing
+
+
+def _loop(frames, phase, seed, mix):
+    rng = np.random.default_rng(seed)
+    t = phase + np.linspace(0, 4 * math.pi, frames)
+    return np.tanh(np.stack([np.cos(t), np.sin(t)], 1) @ mix) + 0.01 * rng.standard_normal((frames, mix.shape[1]))
+
+
+@pytest.fixture(scope="module")
+def setting():
+    mix = np.random.default_rng(0).standard_normal((2, 6))
+    train, new = _loop(80, 0.0, 1, mix), _loop(40, 0.7, 2, mix)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        model = GPDM([train], latent_dim=2, order=2)
+        model.fit(rounds=15, iterations=20)
+    return model, train, new
+
+
+def test_hidden_columns_come_back_far_better_than_simple_fills(setting):
+    model, train, new = setting
+    hidden = [1, 4]
+    observed = new.copy()
+    observed[20:, hidden] = np.nan
+    result = reconstruct_missing(model, observed)
+    error = np.abs(result.filled.numpy()[20:, hidden] - new[20:, hidden]).mean()
+    column_mean = np.abs(train[:, hidden].mean(0) - new[20:, hidden]).mean()
+    present = [d for d in range(6) if d not in hidden]
+    nearest = train[((new[20:, None, present] - train[None, :, present]) ** 2).sum(-1).argmin(1)][:, hidden]
+    assert error < 0.2 * column_mean
+    assert error < np.abs(nearest - new[20:, hidden]).mean()
+    np.testing.assert_array_equal(result.filled.numpy()[:20], new[:20])  # observed entries are kept
+
+
+def test_the_dynamics_carry_a_wholly_missing_frame(setting):
+    model, _, new = setting
+    observed = new.copy()
+    observed[25] = np.nan
+    result = reconstruct_missing(model, observed)
+    assert torch.isfinite(result.filled).all()
+    neighbours = np.abs(new[24] - new[25]).mean()
+    assert np.abs(result.filled.numpy()[25] - new[25]).mean() < neighbours
+    with pytest.raises(ValueError, match="no observed entry"):
+        reconstruct_missing(model, observed, dynamics=False)
+
+
+def test_bad_input_is_named(setting):
+    model, _, new = setting
+    with pytest.raises(ValueError, match=r"\(T, D=6\)"):
+        reconstruct_missing(model, new[:, :4])
+    with pytest.raises(ValueError, match="no entry"):
+        reconstruct_missing(model, np.full((5, 6), np.nan))

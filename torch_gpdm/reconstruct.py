@@ -1,0 +1,125 @@
+"""Missing entries of a new sequence, filled by a trained GPDM: its latents fitted to what is
+observed, under the learned dynamics (the GP-LVM literature's missing-data reconstruction).
+
+Given a new sequence ``Y (T, D)`` with NaN where an entry is missing, the latents ``X (T, q)``
+minimise
+
+    sum_t sum_{d observed at t} [ (y_td - mu_d(x_t))^2 / v_d(x_t) + log v_d(x_t) ] / 2
+    - sum_{t >= order} log p(x_t | x_{t-1}[, x_{t-2}])
+
+(the observation GP's predictive density of the observed entries, ``mu``/``v`` as
+:class:`~torch_gpdm.predict.ObservationMap` gives them, plus the GPDM's one-step dynamics
+density), by L-BFGS from each frame's best training latent (the one whose reconstruction is
+closest over that frame's observed entries). The missing entries are the observation map's mean at
+the fitted latents. The model's own latents and hyperparameters stay fixed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .predict import ObservationMap
+
+__all__ = ["Reconstruction", "reconstruct_missing"]
+
+
+@dataclass
+class Reconstruction:
+    """``latents (T, q)``; ``mean``/``variance (T, D)`` the observation map there (data units);
+    ``filled (T, D)`` the input with its missing entries replaced by ``mean``; ``objective`` the
+    final value of the module docstring's objective."""
+
+    latents: torch.Tensor
+    mean: torch.Tensor
+    variance: torch.Tensor
+    filled: torch.Tensor
+    objective: float
+
+
+def _start(model, observe: ObservationMap, observed: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+    """Each frame's training latent whose reconstruction is nearest over the frame's observed
+    entries; a frame with none, linearly between its observed neighbours' (the dynamics pull it)."""
+    training = model.X.detach()
+    with torch.no_grad():
+        shapes, _ = observe(training, with_variance=False)  # (N, D)
+        values = torch.nan_to_num(observed)
+        distance = ((values[:, None, :] - shapes[None]) ** 2 * seen[:, None, :]).sum(-1)  # (T, N)
+        start = training[distance.argmin(1)].clone()
+        has = seen.any(1)
+        if not bool(has.all()):
+            frames = torch.arange(len(start), dtype=start.dtype, device=start.device)
+            known = has.nonzero().flatten()
+            for k in range(start.shape[1]):
+                start[~has, k] = torch.as_tensor(np.interp(frames[~has].cpu().numpy(), frames[known].cpu().numpy(),
+                                                           start[known, k].cpu().numpy()), dtype=start.dtype,
+                                                 device=start.device)
+    return start
+
+
+def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int = 20,
+                        iterations: int = 50) -> Reconstruction:
+    """Fill the missing (NaN) entries of ``observed (T, D)`` with ``model`` (module docstring).
+
+    Args:
+        model: a trained :class:`~torch_gpdm.GPDM` over the same ``D`` channels.
+        observed: the new sequence, NaN where missing; a frame may be wholly missing when the
+            dynamics tie it to its neighbours.
+        dynamics: include the one-step dynamics density (``False``: each frame on its own).
+        rounds, iterations: L-BFGS rounds and iterations per round.
+    Raises:
+        ValueError: wrong shape, no observed entry at all, or a frame with nothing observed
+            and ``dynamics=False``.
+    """
+    dtype, device = model.X.dtype, model.X.device
+    observed = torch.as_tensor(observed, dtype=dtype, device=device)
+    if observed.ndim != 2 or observed.shape[1] != model.data_dim:
+        raise ValueError(f"observed must be (T, D={model.data_dim}), got shape {tuple(observed.shape)}")
+    if torch.isinf(observed).any():
+        raise ValueError("observed holds inf; mark missing entries with NaN")
+    seen = torch.isfinite(observed)
+    if not bool(seen.any()):
+        raise ValueError("observed has no entry to fit")
+    if not dynamics and not bool(seen.any(1).all()):
+        raise ValueError("a frame has no observed entry: with dynamics=False nothing places it")
+    observe = ObservationMap(model)
+    prior = model.motion_prior()
+    spec = model.spec
+    weight = seen.to(dtype)
+    target = torch.nan_to_num(observed)
+    latents = _start(model, observe, observed, seen).requires_grad_(True)
+    optimizer = torch.optim.LBFGS([latents], max_iter=iterations, line_search_fn="strong_wolfe")
+
+    def objective() -> torch.Tensor:
+        mean, variance = observe.gp(latents)  # differentiable in the latents
+        mean = mean + observe.mean
+        variance = variance.unsqueeze(-1) / observe.w_sq
+        value = 0.5 * (((target - mean) ** 2 / variance + torch.log(variance)) * weight).sum()
+        if dynamics and latents.shape[0] > spec.order:
+            before = latents[:-2] if spec.order == 2 else None
+            previous = latents[spec.order - 1:-1]
+            step_mean, step_variance = prior.gp(spec.make_inputs(previous, before))
+            step_mean = spec.next_state(previous, step_mean)
+            residual = ((latents[spec.order:] - step_mean) ** 2).sum(-1)
+            value = value + 0.5 * (residual / step_variance + model.latent_dim * torch.log(step_variance)).sum()
+        return value
+
+    def closure():
+        optimizer.zero_grad()
+        value = objective()
+        value.backward()
+        return value
+
+    for _ in range(rounds):
+        previous_value = float(objective().detach())
+        optimizer.step(closure)
+        current = float(objective().detach())
+        if not math.isfinite(current) or abs(previous_value - current) <= 1e-9 * (1 + abs(current)):
+            break
+    final = latents.detach()
+    mean, variance = observe(final)
+    filled = torch.where(seen, observed, mean)
+    return Reconstruction(final, mean, variance, filled, float(objective().detach()))
