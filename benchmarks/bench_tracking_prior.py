@@ -37,7 +37,9 @@ farther than the median spacing between neighbouring markers left unlabelled (al
 no gate: every point labelled). Scored: the share of
 visible markers labelled wrong, and left unlabelled.
 
-``--in-sample`` trains every prior on the tested flight too: what each predictor reaches when the
+``--adapt-wingbeats N`` adds the tested flight's first N wingbeats to the training (a prior adapted
+on the flight as a lab would, from its first wingbeats) and scores only the frames after them, for
+every method alike. ``--in-sample`` trains every prior on the tested flight too: what each predictor reaches when the
 prior knows the motion, against which the held-out numbers show how much of the error is the
 dynamics not carrying over to an unseen flight.
 
@@ -52,6 +54,7 @@ wrong labels of the constant-acceleration labeller, no more unlabelled).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import tempfile
 import time
@@ -224,8 +227,10 @@ def labelling(model, flight: Flight, step: int, generator: torch.Generator) -> d
             "constant_acceleration_hungarian_ungated": label_scores(ungated, order, scored)}
 
 
-def one_step(model, flight: Flight, step: int, pca: PCAAR2, channels: list[str], marker_noise: float) -> dict:
-    """Every method's one-step errors ``(n,)`` on the flight at every ``step``-th frame."""
+def one_step(model, flight: Flight, step: int, pca: PCAAR2, channels: list[str], marker_noise: float,
+             first_scored: int = 0) -> dict:
+    """Every method's one-step errors ``(n,)`` on the flight at every ``step``-th frame (scored from
+    full-rate frame ``first_scored`` on)."""
     used, points = resolve_markers(flight.tree, flight.markers.names)
     markers = torch.as_tensor(flight.markers.select(used).points[::step])
     settings = TrackerSettings(marker_noise=marker_noise, base_acceleration=marker_noise, rotation_acceleration=0.02,
@@ -235,7 +240,7 @@ def one_step(model, flight: Flight, step: int, pca: PCAAR2, channels: list[str],
         tracked = track_markers(markers, model, flight.tree, points, method="iekf", settings=settings)
     seen = torch.isfinite(markers).all(-1)
     scored = seen.clone()
-    scored[:3] = False
+    scored[:max(3, -(-first_scored // step))] = False
     for lag in (1, 2, 3):
         scored[lag:] &= seen[:-lag]
     measurement = SkeletonMeasurement(model, flight.tree, points)
@@ -273,6 +278,8 @@ def main() -> None:
     parser.add_argument("--balance", type=float, default=1.0)
     parser.add_argument("--rounds", type=int, default=50)
     parser.add_argument("--marker-noise", type=float, default=0.3, help="cm: measurement + model error")
+    parser.add_argument("--adapt-wingbeats", type=float, default=0.0, help="train on the tested flight's first N "
+                        "wingbeats too and score only the frames after them (0: off)")
     parser.add_argument("--in-sample", action="store_true", help="train on the tested flight too (a yardstick: "
                         "what the predictors reach when the prior has seen the motion)")
     args = parser.parse_args()
@@ -293,6 +300,10 @@ def main() -> None:
     steps = sorted(set(args.step) | ({args.label_step} if args.label_step else set()))
     for test, train in experiments(args):
         flight, training = flight_of(test), [flight_of(f) for f in train]
+        first_scored = 0
+        if args.adapt_wingbeats:  # the tested flight's first wingbeats join the training, the rest is scored
+            first_scored = round(args.adapt_wingbeats * flight.wingbeat_frames)
+            training = training + [dataclasses.replace(flight, joints=flight.joints[:first_scored])]
         channels = prior_channels(training)
         for step in steps:
             began = time.perf_counter()
@@ -300,7 +311,8 @@ def main() -> None:
             pca = PCAAR2([r for f in training for r in joint_runs(f, channels, step)], args.latent_dim)
             trained = time.perf_counter() - began
             if step in args.step:
-                for method, values in one_step(model, flight, step, pca, channels, args.marker_noise).items():
+                for method, values in one_step(model, flight, step, pca, channels, args.marker_noise,
+                                               first_scored).items():
                     pooled.setdefault((step, method), []).append(values)
                     emit(NAME, flight=flight.name, step=step, method=method, **summary(values))
             if step == args.label_step:
