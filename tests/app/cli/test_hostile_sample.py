@@ -48,3 +48,11 @@ def test_a_small_run_says_what_it_did_and_keeps_the_samples_asked_for(cli, tmp_p
     assert ran.code == 0, ran.err
     assert "2 chains x 50 draws" in ran.out and "kept 6" in ran.out
     assert np.load(tmp_path / "s" / "samples.npz")["latents"].shape[0] == 6
+
+
+def test_a_folder_another_run_is_writing_is_refused(cli, tmp_path, tiny_checkpoint, no_sampling):
+    import os
+
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / ".lock").write_text(str(os.getppid()))  # a live process that is not this one
+    assert cli("sample", tiny_checkpoint, "--out", tmp_path / "s").refused("being written by another run")

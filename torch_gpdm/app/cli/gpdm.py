@@ -19,7 +19,7 @@ from torch_gpdm.model import GPDM
 from torch_gpdm.training import SCHEDULES, fit
 
 from .arguments import balance, frame_range, nonnegative_float, nonnegative_int, positive_int
-from .outputs import Output, check_outputs, is_checkpoint_file, not_binary_output
+from .outputs import Output, RunLock, check_outputs, is_checkpoint_file, not_binary_output
 
 log = logging.getLogger("torch_gpdm.cli.gpdm")
 
@@ -157,12 +157,17 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    check_outputs([Output("--out", Path(args.out), names=DEMO_OUTPUTS)], [])
+    with RunLock(Path(args.out)):
+        return _demo(args)
+
+
+def _demo(args) -> int:
     from torch_gpdm.datasets.synthetic import synthetic_bat_flight
     from torch_gpdm.plotting import plot_joint_angles, plot_latent_space, plot_loss
 
     quick = bool(os.environ.get("CI")) or args.quick
     out = Path(args.out)
-    check_outputs([Output("--out", out, names=DEMO_OUTPUTS)], [])
     out.mkdir(parents=True, exist_ok=True)
     data = synthetic_bat_flight(n_frames=240 if quick else 400, seed=args.seed)
     args.rounds = min(args.rounds, 15) if quick else args.rounds

@@ -148,6 +148,7 @@ class RunLock:
         return int(text) if text.isdigit() else None
 
     def __enter__(self) -> RunLock:
+        self.created = not self.folder.exists()  # a run that fails before writing leaves no empty folder
         self.folder.mkdir(parents=True, exist_ok=True)
         for _ in range(2):
             try:
@@ -167,6 +168,8 @@ class RunLock:
     def __exit__(self, *exc) -> None:
         if self._holder() == os.getpid():
             self.path.unlink(missing_ok=True)
+        if self.created and self.folder.is_dir() and not any(self.folder.iterdir()):
+            self.folder.rmdir()
 
 
 def _alive(pid: int) -> bool:

@@ -22,7 +22,7 @@ from torch_gpdm.files import atomic_write, write_json
 from torch_gpdm.model import GPDM
 
 from .arguments import nonnegative_int, positive_float, positive_int
-from .outputs import Output, check_outputs
+from .outputs import Output, RunLock, check_outputs
 
 log = logging.getLogger("torch_gpdm.sample")
 
@@ -54,12 +54,17 @@ def kept_draws(total: int, samples: int) -> torch.Tensor:
 
 
 def cmd_sample(args) -> int:
+    check_outputs([Output("--out", Path(args.out), names=OUTPUTS)], [args.model])
+    with RunLock(Path(args.out)):
+        return _sample(args)
+
+
+def _sample(args) -> int:
     from torch_gpdm.plotting import plot_trajectory_samples
     from torch_gpdm.sampling.trajectories import sample_trajectories
 
     from .gpdm import write_trajectory
 
-    check_outputs([Output("--out", Path(args.out), names=OUTPUTS)], [args.model])
     model = GPDM.load(args.model)
     chains = args.chains
     per_chain = draws_per_chain(args.samples, chains)

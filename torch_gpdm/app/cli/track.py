@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .arguments import frame_range, positive_float, positive_int
-from .outputs import Output, check_outputs
+from .outputs import Output, RunLock, check_outputs
 
 #: what ``--out DIR`` receives (``markers.c3d`` instead of ``markers.csv`` for a C3D input)
 OUTPUTS = ("markers.csv", "flags.csv", "report.json", "fig_tracked_markers.png")
@@ -26,6 +26,14 @@ def _markers_output(source: Path) -> str:
 
 
 def cmd_track(args) -> int:
+    source, prior, out = Path(args.markers), Path(args.prior), Path(args.out)
+    inputs = [source, prior] + ([Path(args.skeleton)] if Path(args.skeleton).suffix else [])
+    check_outputs([Output("--out", out, names=OUTPUTS + ("markers.c3d",))], inputs)
+    with RunLock(out):
+        return _track(args, source, prior, out)
+
+
+def _track(args, source: Path, prior: Path, out: Path) -> int:
     from capture.files import MarkerTrajectories, read_markers, write_csv, write_json, write_markers
     from kinematics import resolve_skeleton
     from torch_gpdm import __version__
@@ -34,9 +42,6 @@ def cmd_track(args) -> int:
     from ..marker_tracking import FLAGS, track_marker_trajectories
     from ..measurement import load_prior
 
-    source, prior, out = Path(args.markers), Path(args.prior), Path(args.out)
-    inputs = [source, prior] + ([Path(args.skeleton)] if Path(args.skeleton).suffix else [])
-    check_outputs([Output("--out", out, names=OUTPUTS + ("markers.c3d",))], inputs)
     tree = resolve_skeleton(args.skeleton)
     model = load_prior(prior, tree)
     markers = read_markers(source)  # CSV, NPZ or C3D
