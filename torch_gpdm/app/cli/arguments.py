@@ -28,20 +28,21 @@ def _integer(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
 
 
+def _count(text: str, lowest: int) -> int:
+    value = _integer(text)
+    if not lowest <= value <= MAX_COUNT:
+        raise argparse.ArgumentTypeError(f"must be a whole number from {lowest} to {MAX_COUNT:,}, got {text}")
+    return value
+
+
 def positive_int(text: str) -> int:
     """An integer ``>= 1`` (and at most :data:`MAX_COUNT`)."""
-    value = _integer(text)
-    if not 1 <= value <= MAX_COUNT:
-        raise argparse.ArgumentTypeError(f"must be a whole number from 1 to {MAX_COUNT:,}, got {text}")
-    return value
+    return _count(text, 1)
 
 
 def nonnegative_int(text: str) -> int:
     """An integer ``>= 0`` (and at most :data:`MAX_COUNT`)."""
-    value = _integer(text)
-    if not 0 <= value <= MAX_COUNT:
-        raise argparse.ArgumentTypeError(f"must be a whole number from 0 to {MAX_COUNT:,}, got {text}")
-    return value
+    return _count(text, 0)
 
 
 def nonnegative_float(text: str) -> float:

@@ -19,6 +19,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from torch_gpdm.files import process_alive
+
 __all__ = ["Output", "RunLock", "check_outputs", "is_checkpoint_file", "not_binary_output", "same_file"]
 
 
@@ -155,7 +157,7 @@ class RunLock:
                 handle = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 holder = self._holder()
-                if holder is not None and holder != os.getpid() and _alive(holder):
+                if holder is not None and holder != os.getpid() and process_alive(holder):
                     raise ValueError(f"{self.option} {self.folder} is being written by another run (process "
                                      f"{holder}); wait for it or choose another folder") from None
                 self.path.unlink(missing_ok=True)  # a killed run's lock
@@ -170,13 +172,3 @@ class RunLock:
             self.path.unlink(missing_ok=True)
         if self.created and self.folder.is_dir() and not any(self.folder.iterdir()):
             self.folder.rmdir()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, ValueError):
-        return True
-    return True
