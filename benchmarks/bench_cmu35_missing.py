@@ -1,15 +1,15 @@
 """The published CMU-35 missing-data benchmark (``../shared/docs/cmu35-missing-data.md``).
 
 Protocol check: the two nearest-neighbour rows, which a correct representation and error code
-reproduce to the printed digits. Then the GPDM: trained (exact, q=3, second order, linear+RBF,
-``--rounds``) on the 31 training sequences, standardised; the hidden columns of test rows 63-124
+reproduce to the printed digits. Then the GPDM: trained (sparse with ``--inducing M`` points, or exact
+for M = 0; q=3, second order, linear+RBF, ``--rounds``) on the 31 training sequences, standardised; the hidden columns of test rows 63-124
 reconstructed by fitting the test sequence's latents to what is observed under the dynamics
 (:func:`torch_gpdm.reconstruct.reconstruct_missing`), and scored like every row (SC, RA). Prints one
 JSON line per (method, part) with the published values beside, and ``--save DIR`` writes the
 GPDM's reconstructed hidden entries as ``leg.npy`` (62 x 7) and ``body.npy`` (62 x 30), radians,
 in the benchmark's column order.
 
-    python benchmarks/bench_cmu35_missing.py [--rounds 50] [--save DIR]
+    python benchmarks/bench_cmu35_missing.py [--rounds 50] [--inducing 200 0] [--save DIR]
 """
 
 from __future__ import annotations
@@ -43,7 +43,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=50, help="training rounds of the GPDM (10 L-BFGS steps each)")
     parser.add_argument("--latent-dim", type=int, default=3)
-    parser.add_argument("--save", type=Path, help="folder for leg.npy and body.npy (the GPDM's hidden entries)")
+    parser.add_argument("--inducing", type=int, nargs="+", default=[200],
+                        help="inducing points of the sparse GPDMs to run; 0 is the exact GPDM (slow here: ~1.7 s "
+                             "per objective evaluation at N=2613)")
+    parser.add_argument("--balance", default="1", help="dynamics weight (a number or 'auto')")
+    parser.add_argument("--save", type=Path, help="folder for leg.npy and body.npy (the first model's hidden entries)")
     args = parser.parse_args()
     torch.set_default_dtype(torch.float64)
     bench = load_cmu35(require(SHARED_DATA / "cmu_mocap_walk" / "cmu35WalkJog.mat").parent)
@@ -58,31 +62,33 @@ def main() -> None:
                  reproduced=bool((round(errors["SC"], 3), round(errors["RA"], 3)) == digits))
 
     mean, sd = bench.mean, bench.sd
-    began = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        model = GPDM([torch.as_tensor((s - mean) / sd) for s in bench.train], latent_dim=args.latent_dim, order=2,
-                     kernel="linear+rbf")
-        result = fit(model, balance=1.0, rounds=args.rounds, iterations=10)
-    trained = time.perf_counter() - began
-    emit(NAME, stage="train", frames=model.n_frames, dims=model.data_dim, rounds=result.rounds,
-         seconds=round(trained, 1), contended=True)
-    standardised = (bench.test - mean) / sd
-    for part, hidden in HIDDEN.items():
-        observed = standardised.copy()
-        observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
+    balance = args.balance if args.balance == "auto" else float(args.balance)
+    for index, inducing in enumerate(args.inducing):
+        label = f"GPDM q={args.latent_dim} " + ("(exact)" if inducing == 0 else f"(sparse, M={inducing})")
         began = time.perf_counter()
-        filled = reconstruct_missing(result.model, observed).filled.numpy()
-        predicted = filled[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
-        errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
-        best = min(v[part][0] for k, v in PUBLISHED.items())
-        emit(NAME, method=f"GPDM q={args.latent_dim} (exact)", part=part, SC=round(errors["SC"], 3),
-             RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best),
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            model = GPDM([torch.as_tensor((s - mean) / sd) for s in bench.train], latent_dim=args.latent_dim,
+                         order=2, kernel="linear+rbf", inducing=inducing or None)
+            result = fit(model, balance=balance, rounds=args.rounds, iterations=10)
+        emit(NAME, stage="train", method=label, frames=model.n_frames, dims=model.data_dim,
+             rounds=result.history.rounds, evaluations=result.history.evaluations,
              seconds=round(time.perf_counter() - began, 1))
-        if args.save:
-            args.save.mkdir(parents=True, exist_ok=True)
-            np.save(args.save / f"{part}.npy", predicted)
-
+        standardised = (bench.test - mean) / sd
+        for part, hidden in HIDDEN.items():
+            observed = standardised.copy()
+            observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
+            began = time.perf_counter()
+            filled = reconstruct_missing(result.model, observed).filled.numpy()
+            predicted = filled[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
+            errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+            best = min(v[part][0] for k, v in PUBLISHED.items())
+            emit(NAME, method=label, part=part, SC=round(errors["SC"], 3), RA=round(errors["RA"], 3),
+                 target_SC=best, met=bool(errors["SC"] <= best), balance=balance,
+                 seconds=round(time.perf_counter() - began, 1))
+            if args.save and index == 0:
+                args.save.mkdir(parents=True, exist_ok=True)
+                np.save(args.save / f"{part}.npy", predicted)
 
 if __name__ == "__main__":
     main()

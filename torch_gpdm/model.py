@@ -27,6 +27,7 @@ from .dynamics import (
 from .errors import CheckpointError
 from .kernels import WANG_KERNEL_CODES, Kernel, RBFKernel, dynamics_kernel, dynamics_kernel_name
 from .linalg import safe_cholesky
+from .sparse import INDUCING_INITS, check_inducing_count, collapsed_data_term, column_quadratic_forms, initial_inducing
 from .training import fit as fit_model
 
 #: kappa^2, the variance of the prior on each weight w_d
@@ -98,11 +99,19 @@ class GPDM(nn.Module):
             the original's ``[1, 1, e]``, ``[0.9, 1, 0.1, e]`` (linear+RBF) and ``w = 1``.
         center: subtract column means (kept in ``mean`` and added back on prediction).
         channels: optional names of the D columns, kept in checkpoints.
+        inducing: ``M``, the number of inducing points of a sparse GPDM (Titsias' collapsed bound
+            for both GPs, :mod:`torch_gpdm.sparse`): O(N M^2) per evaluation instead of O(N^3).
+            ``None`` (default): exact. ``M >= N`` falls back to exact with a warning; the
+            dynamics GP uses ``min(M, pairs)``.
+        inducing_init: ``"kmeans"`` (k-means centres of the initial latents and dynamics inputs)
+            or ``"subset"`` (evenly spaced rows).
+        learn_inducing: optimise the inducing inputs with the latents (default) or keep them fixed.
         dtype, device: default float64 (or a float tensor's dtype) on the data's device.
 
     Parameters (all positive ones stored as logs): ``X``, ``obs_kernel.log_params``
     (``[gamma, amp, beta]``, amp fixed at 1 as in the original), ``dyn_kernel.log_params``,
-    ``log_w``. Buffers: ``Y`` (centered), ``mean``, ``lengths``.
+    ``log_w``; sparse models also ``Z_obs (M, q)`` and ``Z_dyn (M', order*q)``, the inducing inputs.
+    Buffers: ``Y`` (centered), ``mean``, ``lengths``.
     """
 
     def __init__(
@@ -121,6 +130,9 @@ class GPDM(nn.Module):
         center: bool = True,
         mean=None,
         channels: Sequence[str] | None = None,
+        inducing: int | None = None,
+        inducing_init: str = "kmeans",
+        learn_inducing: bool = True,
         dtype: torch.dtype | None = None,
         device=None,
     ):
@@ -196,6 +208,25 @@ class GPDM(nn.Module):
         if log_w.numel() != data_dim:
             raise ValueError(f"w must have D={data_dim} entries, got {log_w.numel()}")
         self.log_w = nn.Parameter(log_w)
+        self._init_inducing(check_inducing_count(inducing, n_frames), inducing_init, learn_inducing)
+
+    def _init_inducing(self, count: int | None, method: str, learn: bool) -> None:
+        """``Z_obs``/``Z_dyn`` for a sparse model (``None`` for an exact one)."""
+        if method not in INDUCING_INITS:
+            raise ValueError(f"inducing_init must be one of {INDUCING_INITS}, got {method!r}")
+        if count is not None and count >= self.n_frames:
+            warnings.warn(f"{count} inducing points for {self.n_frames} frames: no saving over the exact GPDM, "
+                          "which is used instead", UserWarning, stacklevel=3)
+            count = None
+        self.register_parameter("Z_obs", None)
+        self.register_parameter("Z_dyn", None)
+        if count is None:
+            return
+        inputs, _ = self.dynamics_pairs()
+        with torch.no_grad():
+            self.Z_obs = nn.Parameter(initial_inducing(self.X, count, method=method), requires_grad=learn)
+            self.Z_dyn = nn.Parameter(initial_inducing(inputs, min(count, inputs.shape[0]), method=method),
+                                      requires_grad=learn)
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -220,9 +251,21 @@ class GPDM(nn.Module):
         """Per-dimension scale weights ``(D,)``."""
         return torch.exp(self.log_w)
 
+    @property
+    def inducing(self) -> int | None:
+        """``M``, the observation GP's inducing points; ``None`` for the exact model."""
+        return None if self.Z_obs is None else self.Z_obs.shape[0]
+
     def hyperparameters(self) -> list[nn.Parameter]:
-        """Kernel log-hyperparameters optimised by gradient (w is set in closed form)."""
-        return [self.obs_kernel.log_params, self.dyn_kernel.log_params]
+        """Kernel log-hyperparameters optimised by gradient (w is set in closed form), and the
+        inducing inputs of a sparse model when they are learned."""
+        inducing = [z for z in (self.Z_obs, self.Z_dyn) if z is not None and z.requires_grad]
+        return [self.obs_kernel.log_params, self.dyn_kernel.log_params, *inducing]
+
+    def _data_term(self, kernel, inputs, targets, inducing, what: str) -> torch.Tensor:
+        if inducing is None:
+            return kernel.data_term(inputs, targets, what=what)
+        return collapsed_data_term(kernel, inputs, targets, inducing, what=what)
 
     # ------------------------------------------------------------- objective
     def dynamics_pairs(self, latents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -241,14 +284,14 @@ class GPDM(nn.Module):
         n, d, q = self.n_frames, self.data_dim, self.latent_dim
         w = self.w
 
-        data_y = self.obs_kernel.data_term(X, Y * w, what="observation kernel K_Y")
+        data_y = self._data_term(self.obs_kernel, X, Y * w, self.Z_obs, "observation kernel K_Y")
         log_lik_y = -0.5 * d * n * LOG_2PI - data_y
         log_lik_y = log_lik_y + n * self.log_w.sum() + self.obs_kernel.log_prior(boxed=boxed_priors)
         log_lik_y = log_lik_y + d * math.log(2.0) - 0.5 * d * math.log(2.0 * math.pi * W_PRIOR_VARIANCE)
         log_lik_y = log_lik_y - 0.5 / W_PRIOR_VARIANCE * (w * w).sum()
 
         inputs, outputs = self.dynamics_pairs()
-        data_x = self.dyn_kernel.data_term(inputs, outputs, what="dynamics kernel K_X")
+        data_x = self._data_term(self.dyn_kernel, inputs, outputs, self.Z_dyn, "dynamics kernel K_X")
         n_pairs, n_seq = outputs.shape[0], self.lengths.numel()
         log_lik_dyn = -0.5 * q * n_pairs * LOG_2PI - data_x
         first = X[self.index.starts]
@@ -268,9 +311,13 @@ class GPDM(nn.Module):
 
     @torch.no_grad()
     def update_w(self) -> torch.Tensor:
-        """Set each weight in closed form, ``w_d^2 = N / (y_d' K_Y^-1 y_d + 1/kappa^2)``; returns w."""
-        factor = safe_cholesky(self.obs_kernel.matrix(self.X), what="observation kernel K_Y")
-        quad = (self.Y * torch.cholesky_solve(self.Y, factor)).sum(dim=0)
+        """Set each weight in closed form, ``w_d^2 = N / (y_d' K_Y^-1 y_d + 1/kappa^2)``; returns w.
+        (Sparse: ``(Q + s2 I)^-1`` for ``K_Y^-1``, the bound's own maximiser: its trace term has no w.)"""
+        if self.Z_obs is None:
+            factor = safe_cholesky(self.obs_kernel.matrix(self.X), what="observation kernel K_Y")
+            quad = (self.Y * torch.cholesky_solve(self.Y, factor)).sum(dim=0)
+        else:
+            quad = column_quadratic_forms(self.obs_kernel, self.X, self.Y, self.Z_obs, what="observation kernel K_Y")
         w_sq = self.n_frames / (quad + 1.0 / W_PRIOR_VARIANCE)
         self.log_w.copy_(0.5 * torch.log(w_sq))
         return self.w
@@ -309,6 +356,8 @@ class GPDM(nn.Module):
             "lengths": self.lengths.tolist(),
             "channels": self.channels,
             "dtype": str(self.X.dtype).removeprefix("torch."),
+            "inducing": self.inducing,
+            "learn_inducing": bool(self.Z_obs.requires_grad) if self.Z_obs is not None else None,
         }
 
     def save(self, path, *, metadata: dict | None = None):
@@ -358,10 +407,26 @@ class GPDM(nn.Module):
                 center=False,
                 mean=state["mean"].to(torch.float64).numpy(),
                 channels=config["channels"],
+                # the stored inducing inputs replace these (a subset is the cheapest start)
+                inducing=config.get("inducing"),
+                inducing_init="subset",
+                learn_inducing=bool(config.get("learn_inducing", True)),
                 dtype=getattr(torch, config["dtype"]),
             )
+        if config.get("inducing") is not None and model.inducing is None:
+            raise ValueError(f"the config has {config['inducing']} inducing points for {model.n_frames} frames")
+        model._resize_inducing(state)
         model.load_state_dict(state, strict=True)
         return model
+
+    def _resize_inducing(self, state: dict) -> None:
+        """Give ``Z_dyn`` the stored shape, which a refit may not share with a fresh model's."""
+        stored = state.get("Z_dyn")
+        if self.Z_dyn is not None and stored is not None and stored.shape != self.Z_dyn.shape:
+            if stored.ndim != 2 or stored.shape[1] != self.Z_dyn.shape[1]:
+                raise ValueError(f"stored dynamics inducing inputs have shape {tuple(stored.shape)}, "
+                                 f"expected (M, {self.Z_dyn.shape[1]})")
+            self.Z_dyn = nn.Parameter(stored.clone(), requires_grad=self.Z_dyn.requires_grad)
 
     # ---------------------------------------------------- the original's arrays
     @property
@@ -433,6 +498,7 @@ class GPDM(nn.Module):
         return (
             f"N={self.n_frames}, D={self.data_dim}, q={self.latent_dim}, sequences={self.lengths.numel()}, "
             f"order={self.spec.order}, output={self.spec.output}, kernel={self.kernel_name}"
+            + (f", inducing={self.inducing}" if self.inducing is not None else "")
         )
 
 

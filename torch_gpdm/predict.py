@@ -8,6 +8,7 @@ the model changes.
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import TYPE_CHECKING
 
@@ -15,6 +16,7 @@ import torch
 
 from .errors import GPDMNumericalError
 from .linalg import safe_cholesky
+from .sparse import SparseConditionedGP
 
 if TYPE_CHECKING:  # annotations only: the model imports this module, not the reverse
     from .model import GPDM
@@ -29,28 +31,37 @@ class _ConditionedGP:
 
     def __init__(self, kernel, inputs: torch.Tensor, targets: torch.Tensor, *, what: str):
         with torch.no_grad():
-            self.kernel = kernel
+            # a frozen copy: differentiable queries never reach the model's parameters
+            self.kernel = copy.deepcopy(kernel).requires_grad_(False)
             self.inputs = inputs.detach()
             self.factor = safe_cholesky(kernel.matrix(self.inputs), what=what)
             self.alpha = torch.cholesky_solve(targets.detach(), self.factor)
             self.noise = kernel.noise.detach()
+            self.signs = torch.ones(self.inputs.shape[0], dtype=self.inputs.dtype, device=self.inputs.device)
 
-    def __call__(self, query: torch.Tensor, *, with_variance: bool = True):
-        """Mean ``(..., C)`` and variance ``(...)`` (including the noise) at ``query (..., d)``."""
+    def __call__(self, query: torch.Tensor, *, with_variance: bool = True, differentiable: bool = False):
+        """Mean ``(..., C)`` and variance ``(...)`` (including the noise) at ``query (..., d)``;
+        ``differentiable=True`` keeps autograd's graph to ``query`` (for fitting latents to data)."""
         flat = query.reshape(-1, query.shape[-1])
         # Blocks of queries keep each (block, N) cross-kernel in cache through its passes.
         rows = max(64, _BLOCK_BYTES // (flat.element_size() * max(self.inputs.shape[0], 1)))
         means, variances = [], []
         for block in torch.split(flat, rows):
-            mean, variance = self._block(block, with_variance)
+            mean, variance = self._block(block, with_variance, differentiable)
             means.append(mean)
             variances.append(variance)
         mean = torch.cat(means).reshape(*query.shape[:-1], -1)
         variance = torch.cat(variances).reshape(query.shape[:-1]) if with_variance else None
         return mean, variance
 
-    def _block(self, block: torch.Tensor, with_variance: bool):
-        cross = self.kernel.predict_cross(block, self.inputs)  # (B, N)
+    def features(self, cross_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(F (..., P, B), signs (P,))`` for cross-covariances ``cross_t (..., N, B)`` to the
+        training inputs: the posterior covariance of two queries is ``k(a, b) - F_a' diag(signs) F_b``
+        (here ``F = L^-1 k`` and every sign is +1; the sparse GP adds a -1 block)."""
+        return torch.linalg.solve_triangular(self.factor, cross_t, upper=False), self.signs
+
+    def _block(self, block: torch.Tensor, with_variance: bool, differentiable: bool):
+        cross = (self.kernel.cross if differentiable else self.kernel.predict_cross)(block, self.inputs)  # (B, N)
         mean = cross @ self.alpha
         if not with_variance:
             return mean, None
@@ -58,6 +69,15 @@ class _ConditionedGP:
         variance = self.kernel.diag(block) + self.noise - (solved * solved).sum(0)
         # Round-off can push a tiny variance below the noise floor; never below it.
         return mean, variance.clamp_min(self.noise)
+
+
+def conditioned_gp(kernel, inputs: torch.Tensor, targets: torch.Tensor, inducing: torch.Tensor | None = None, *,
+                   what: str):
+    """The exact GP conditioned on ``inputs``/``targets``, or with ``inducing (M, d)`` the collapsed
+    bound's predictive (:class:`~torch_gpdm.sparse.SparseConditionedGP`); both are called alike."""
+    if inducing is None:
+        return _ConditionedGP(kernel, inputs, targets, what=what)
+    return SparseConditionedGP(kernel, inputs, targets, inducing, what=what)
 
 
 def _check_states(name: str, states: torch.Tensor, latent_dim: int) -> None:
@@ -78,7 +98,7 @@ class MotionPrior:
         self.spec = model.spec
         self.latent_dim = model.latent_dim
         inputs, outputs = model.dynamics_pairs()
-        self.gp = _ConditionedGP(model.dyn_kernel, inputs, outputs, what="dynamics kernel K_X")
+        self.gp = conditioned_gp(model.dyn_kernel, inputs, outputs, model.Z_dyn, what="dynamics kernel K_X")
         self.dtype, self.device = inputs.dtype, inputs.device
 
     @property
@@ -213,7 +233,7 @@ class ObservationMap:
     """The GP map from latent positions to observations, in the data's original units."""
 
     def __init__(self, model: GPDM):
-        self.gp = _ConditionedGP(model.obs_kernel, model.X, model.Y, what="observation kernel K_Y")
+        self.gp = conditioned_gp(model.obs_kernel, model.X, model.Y, model.Z_obs, what="observation kernel K_Y")
         self.mean = model.mean.detach()
         self.w_sq = (model.w.detach()) ** 2
         self.dtype, self.device, self.latent_dim = model.X.dtype, model.X.device, model.latent_dim

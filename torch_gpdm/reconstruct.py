@@ -94,14 +94,14 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
     optimizer = torch.optim.LBFGS([latents], max_iter=iterations, line_search_fn="strong_wolfe")
 
     def objective() -> torch.Tensor:
-        mean, variance = observe.gp(latents)  # differentiable in the latents
+        mean, variance = observe.gp(latents, differentiable=True)
         mean = mean + observe.mean
         variance = variance.unsqueeze(-1) / observe.w_sq
         value = 0.5 * (((target - mean) ** 2 / variance + torch.log(variance)) * weight).sum()
         if dynamics and latents.shape[0] > spec.order:
             before = latents[:-2] if spec.order == 2 else None
             previous = latents[spec.order - 1:-1]
-            step_mean, step_variance = prior.gp(spec.make_inputs(previous, before))
+            step_mean, step_variance = prior.gp(spec.make_inputs(previous, before), differentiable=True)
             step_mean = spec.next_state(previous, step_mean)
             residual = ((latents[spec.order:] - step_mean) ** 2).sum(-1)
             value = value + 0.5 * (residual / step_variance + model.latent_dim * torch.log(step_variance)).sum()

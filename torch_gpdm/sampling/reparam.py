@@ -79,18 +79,19 @@ class InnovationWhitening:
         eye = torch.eye(steps, dtype=eps.dtype, device=eps.device)
         factor = eye.expand(chains, steps, steps)
         new_inputs = eps.new_zeros(chains, steps, self.spec.input_dim(q))
-        train_solved = eps.new_zeros(chains, steps, target.train_inputs.shape[0])
+        signs = target.conditional.signs  # (P,): see the conditioned GP's features
+        train_solved = eps.new_zeros(chains, steps, signs.shape[0])
         diagonal, states = [], []
         for t in range(steps):
             before = history[-2] if self.spec.order == 2 else None
             u = self.spec.make_inputs(history[-1], before)  # (C, d_in)
             k_train = self.kernel.cross(u.unsqueeze(1), target.train_inputs).squeeze(1)  # (C, Np)
-            solved = torch.linalg.solve_triangular(target.train_factor, k_train.T, upper=False).T  # (C, Np)
+            solved = target.conditional.features(k_train.T)[0].T  # (C, P)
             mean = k_train @ target.train_alpha  # (C, q)
-            variance = self.kernel.diag(u) + target.noise - (solved * solved).sum(-1)  # (C,)
+            variance = self.kernel.diag(u) + target.noise - (solved * solved * signs).sum(-1)  # (C,)
             if t:
                 column = (self.kernel.cross(u.unsqueeze(1), new_inputs[:, :t]).squeeze(1)
-                          - (train_solved[:, :t] @ solved.unsqueeze(-1)).squeeze(-1))  # (C, t)
+                          - (train_solved[:, :t] @ (signs * solved).unsqueeze(-1)).squeeze(-1))  # (C, t)
                 column = torch.nn.functional.pad(column, (0, steps - t))  # (C, T), zeros from t on
                 row = torch.linalg.solve_triangular(factor, column.unsqueeze(-1), upper=False).squeeze(-1)
                 mean = mean + (row.unsqueeze(1) @ eps).squeeze(1)

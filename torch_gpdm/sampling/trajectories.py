@@ -16,7 +16,6 @@ density is far from Gaussian in the latents (the predictive variance grows away 
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from dataclasses import dataclass
@@ -27,7 +26,8 @@ from torch_gpdm.mcmc.hmc import HMCResult, HMCState, run_hmc
 
 from ..dynamics import DynamicsIndex
 from ..errors import GPDMNumericalError
-from ..linalg import safe_cholesky
+from ..predict import conditioned_gp
+from ..sparse import collapsed_data_term
 from ..mcmc import diagnostics
 from .reparam import InnovationWhitening
 
@@ -86,15 +86,21 @@ class TrajectoryTarget:
         self.steps, self.latent_dim = int(steps), model.latent_dim
         self.spec = model.spec
         self.start = _start_states(model, start)
-        self.kernel = copy.deepcopy(model.dyn_kernel).requires_grad_(False)
         with torch.no_grad():
             latents = model.X.detach()
             inputs, outputs = model.dynamics_pairs(latents)
-            factor = safe_cholesky(self.kernel.matrix(inputs), what="dynamics kernel K_X")
-            self.train_inputs, self.train_factor = inputs, factor
-            self.train_alpha = torch.cholesky_solve(outputs, factor)
-            self.train_logdet = 2.0 * torch.log(factor.diagonal()).sum()
-            self.train_quad = (outputs * self.train_alpha).sum()
+            # The learned dynamics GP given its training pairs: exact, or a sparse model's predictive.
+            inducing = getattr(model, "Z_dyn", None)
+            self.conditional = conditioned_gp(model.dyn_kernel, inputs, outputs, inducing, what="dynamics kernel K_X")
+            self.kernel = self.conditional.kernel
+            self.train_inputs, self.train_alpha = self.conditional.inputs, self.conditional.alpha
+            if inducing is None:
+                factor = self.conditional.factor
+                self.train_logdet = 2.0 * torch.log(factor.diagonal()).sum()
+                self.train_quad = (outputs * self.train_alpha).sum()
+            else:  # the training pairs' term is the collapsed bound: a constant here, like the exact one
+                self.train_logdet = torch.zeros((), dtype=latents.dtype, device=latents.device)
+                self.train_quad = 2.0 * collapsed_data_term(self.kernel, inputs, outputs, inducing.detach())
             self.noise = self.kernel.noise.detach()
             self.mean_prediction = model.mean_trajectory(self.steps, start=self.start)
             # The first-state priors of every sequence (training and new) are constants here.
@@ -158,9 +164,10 @@ class TrajectoryTarget:
         inputs, outputs = self.new_index.pairs(states.transpose(0, 1), self.spec)  # (T, C, .)
         inputs, outputs = inputs.transpose(0, 1), outputs.transpose(0, 1)
         cross = self.kernel.cross(inputs, self.train_inputs)  # (C, T, Np)
-        solved = torch.linalg.solve_triangular(self.train_factor, cross.transpose(-1, -2), upper=False)
+        solved, signs = self.conditional.features(cross.transpose(-1, -2))  # (C, P, T), (P,)
         eye = torch.eye(self.steps, dtype=x.dtype, device=x.device)
-        schur = self.kernel.cross(inputs, inputs) + self.noise * eye - solved.transpose(-1, -2) @ solved
+        explained = solved.transpose(-1, -2) @ (signs[:, None] * solved)
+        schur = self.kernel.cross(inputs, inputs) + self.noise * eye - explained
         factor, info = torch.linalg.cholesky_ex(schur)
         ok = info == 0
         factor = torch.where(ok[:, None, None], factor, eye)  # a failed chain gets -inf / NaN

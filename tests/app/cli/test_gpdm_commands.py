@@ -112,3 +112,25 @@ def test_demo_runs_end_to_end(tmp_path, monkeypatch):
 def test_console_script_entry_point():
     result = subprocess.run([sys.executable, "-m", "torch_gpdm.app", "--version"], capture_output=True, text=True)
     assert result.returncode == 0 and "torch-gpdm" in result.stdout
+
+
+def test_fit_sparse_then_sample_and_simulate(tmp_path, cli):
+    data = tmp_path / "walk.npy"
+    np.save(data, _cycle(120))
+    out, report = tmp_path / "sparse.pt", tmp_path / "fit.json"
+    ran = cli("fit", data, "--latent-dim", "2", "--rounds", "3", "--inducing", "16", "--out", out, "--report", report)
+    assert ran.code == 0, ran.err
+    assert json.loads(report.read_text())["inducing"] == 16
+    model = GPDM.load(out)
+    assert model.inducing == 16 and model.Z_obs.shape == (16, 2)
+    assert cli("simulate", out, "--steps", "20", "--out", tmp_path / "sim.csv").code == 0
+    ran = cli("sample", out, "--steps", "10", "--samples", "4", "--out", tmp_path / "samples")
+    assert ran.code == 0, ran.err
+    # options checked before work: a count that is no count, a device this machine lacks
+    for option in (["--inducing", "0"], ["--inducing", "many"], ["--device", "gpu7"]):
+        ran = cli("fit", data, *option, "--out", tmp_path / "x.pt")
+        assert ran.code == 2 and "Traceback" not in ran.err and option[0] in ran.err, ran.err
+    if not __import__("torch").cuda.is_available():
+        ran = cli("fit", data, "--device", "cuda", "--out", tmp_path / "x.pt")
+        assert ran.code == 2 and "no CUDA GPU" in ran.err, ran.err
+    assert not (tmp_path / "x.pt").exists()

@@ -82,3 +82,24 @@ def duration(text: str) -> float:
 def balance(text: str):
     """The dynamics weight: ``"auto"`` (D/q) or a finite number > 0."""
     return "auto" if text == "auto" else positive_float(text)
+
+
+def device_name(text: str) -> str:
+    """A torch device that this machine has (``cpu``, ``cuda``, ``cuda:1``, ``mps``), checked before any work."""
+    import torch  # only this option needs torch at parse time
+
+    try:
+        device = torch.device(text)
+    except RuntimeError:
+        raise argparse.ArgumentTypeError(f"is not a torch device name (cpu, cuda, cuda:1, mps), got {text!r}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise argparse.ArgumentTypeError(f"{text}: this torch build or machine has no CUDA GPU "
+                                             "(torch.cuda.is_available() is False)")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise argparse.ArgumentTypeError(f"{text}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif device.type == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
+        raise argparse.ArgumentTypeError(f"{text}: no MPS device here")
+    elif device.type not in ("cpu", "cuda", "mps"):
+        raise argparse.ArgumentTypeError(f"unsupported device {text!r}; use cpu, cuda[:N] or mps")
+    return str(device)

@@ -16,9 +16,10 @@ from torch_gpdm.datasets import has_marker_header, load_motion
 from torch_gpdm.files import write_csv, write_json
 from torch_gpdm.kernels import DYNAMICS_KERNELS
 from torch_gpdm.model import GPDM
+from torch_gpdm.sparse import INDUCING_INITS
 from torch_gpdm.training import SCHEDULES, fit
 
-from .arguments import balance, frame_range, nonnegative_float, nonnegative_int, positive_int
+from .arguments import balance, device_name, frame_range, nonnegative_float, nonnegative_int, positive_int
 from .outputs import Output, RunLock, check_outputs, is_checkpoint_file, not_binary_output
 
 log = logging.getLogger("torch_gpdm.cli.gpdm")
@@ -59,6 +60,10 @@ def _fit_model(sequences, channels, args, *, progress: bool):
         output=args.output,
         kernel=args.kernel,
         channels=channels,
+        inducing=args.inducing,
+        inducing_init=args.inducing_init,
+        learn_inducing=not args.fixed_inducing,
+        device=args.device,
     )
     return fit(
         model,
@@ -83,6 +88,8 @@ def _report(model: GPDM, history, source: str, seconds: float) -> dict:
             "order": model.spec.order,
             "output": model.spec.output,
             "kernel": model.kernel_name,
+            "inducing": model.inducing,
+            "device": str(model.X.device),
             "seconds": seconds,
             "torch_gpdm_version": __version__,
         }
@@ -208,6 +215,13 @@ def _add_model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=positive_int, default=100, help="outer rounds (default 100)")
     parser.add_argument("--iterations", type=positive_int, default=10, help="L-BFGS iterations per round (default 10)")
     parser.add_argument("--tol", type=nonnegative_float, default=1e-9, help="relative improvement per round to stop at")
+    parser.add_argument("--inducing", type=positive_int, metavar="M",
+                        help="sparse GPDM with M inducing points (Titsias' bound; O(N M^2) per step); default exact")
+    parser.add_argument("--inducing-init", choices=INDUCING_INITS, default="kmeans",
+                        help="where the inducing points start (default kmeans)")
+    parser.add_argument("--fixed-inducing", action="store_true", help="keep the inducing points where they start")
+    parser.add_argument("--device", type=device_name, default="cpu", help="torch device to fit on: cpu (default), cuda, "
+                        "cuda:1, mps")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
 
 

@@ -1,0 +1,148 @@
+"""Exact vs sparse GPDM as the data grow: seconds per objective + gradient, peak memory, time to converge.
+
+Data: synthetic bat flights (``synthetic_bat_flight``, 1000 frames each, a new seed per flight)
+concatenated to N frames, and on request the real data (every Cynopterus trial at full rate from
+``../shared/data``, joint angles of the shoulder/elbow/wrist markers as markers). Each configuration
+runs in its own process, so that its peak resident memory (``ru_maxrss``) is its own. Prints one JSON
+line per configuration.
+
+    python benchmarks/bench_scaling.py                          # per-evaluation table, N = 2k..40k
+    python benchmarks/bench_scaling.py --converge 20000 --inducing 200   # a fit to convergence
+    python benchmarks/bench_scaling.py --held-out 2000 --inducing 200    # sparse vs exact on unseen frames
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from torch_gpdm import GPDM, fit
+from torch_gpdm.datasets import synthetic_bat_flight
+
+from _common import emit
+
+NAME = "scaling"
+FLIGHT = 1000
+EXACT_LIMIT = 5000  # beyond it the exact model's (N, N) matrices take several GB here
+
+
+def flights(n_frames: int, seed: int = 0) -> list[np.ndarray]:
+    """Synthetic flights of ``FLIGHT`` frames (the last one shorter) totalling ``n_frames``."""
+    sizes = [FLIGHT] * (n_frames // FLIGHT) + ([n_frames % FLIGHT] if n_frames % FLIGHT else [])
+    return [synthetic_bat_flight(size, seed=seed + i).sequences[0].numpy() for i, size in enumerate(sizes)]
+
+
+def peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def one_evaluation(n_frames: int, inducing: int | None) -> dict:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        model = GPDM(flights(n_frames), 3, inducing=inducing)
+    times = []
+    for _ in range(3):
+        model.zero_grad()
+        start = time.perf_counter()
+        model.neg_log_posterior().backward()
+        times.append(time.perf_counter() - start)
+    return {"frames": n_frames, "inducing": inducing, "seconds_per_evaluation": round(statistics.median(times), 4),
+            "peak_rss_mb": round(peak_mb(), 1)}
+
+
+def converge(n_frames: int, inducing: int | None, rounds: int, tol: float) -> dict:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        model = GPDM(flights(n_frames), 3, inducing=inducing)
+        start = time.perf_counter()
+        history = fit(model, rounds=rounds, tol=tol).history
+    return {"frames": n_frames, "inducing": inducing, "fit_seconds": round(time.perf_counter() - start, 1),
+            "rounds": history.rounds, "evaluations": history.evaluations, "converged": history.converged,
+            "tol": tol, "objective": [round(history.objective[0], 2), round(history.final_objective, 2)],
+            "peak_rss_mb": round(peak_mb(), 1)}
+
+
+def held_out(n_frames: int, inducing: int, rounds: int) -> dict:
+    """Both models fitted on ``n_frames`` frames; a new flight's second half of channels predicted from
+    its first half (latents fitted under the dynamics, ``reconstruct_missing``), RMS error."""
+    from torch_gpdm.reconstruct import reconstruct_missing
+
+    train = flights(n_frames)
+    test = synthetic_bat_flight(400, seed=999).sequences[0].numpy()
+    hidden = np.arange(test.shape[1]) % 2 == 1
+    observed = test.copy()
+    observed[200:, hidden] = np.nan
+    out = {"frames": n_frames, "inducing": inducing}
+    for label, count in (("exact", None), ("sparse", inducing)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            model = GPDM(train, 3, inducing=count)
+            start = time.perf_counter()
+            fit(model, rounds=rounds)
+            seconds = time.perf_counter() - start
+            filled = reconstruct_missing(model, observed).filled.numpy()
+        error = filled[200:, hidden] - test[200:, hidden]
+        out[f"{label}_rms"] = round(float(np.sqrt((error ** 2).mean())), 4)
+        out[f"{label}_fit_seconds"] = round(seconds, 1)
+    out["sparse_over_exact"] = round(out["sparse_rms"] / out["exact_rms"], 3)
+    return out
+
+
+def _child(args) -> None:
+    torch.set_default_dtype(torch.float64)
+    inducing = None if args.exact else args.inducing
+    if args.converge:
+        record = converge(args.converge, inducing, args.rounds, args.tol)
+    elif args.held_out:
+        record = held_out(args.held_out, args.inducing, args.rounds)
+    else:
+        record = one_evaluation(args.frames[0], inducing)
+    print(json.dumps(record), flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, nargs="+", default=[2000, 5000, 10000, 20000, 40000])
+    parser.add_argument("--inducing", type=int, default=200)
+    parser.add_argument("--exact", action="store_true", help="with --converge: the exact model")
+    parser.add_argument("--converge", type=int, help="fit this many frames to convergence instead")
+    parser.add_argument("--held-out", type=int, help="compare sparse and exact on a new flight after fitting this many")
+    parser.add_argument("--rounds", type=int, default=100)
+    parser.add_argument("--tol", type=float, default=1e-6)
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        _child(args)
+        return
+    common = ["--inducing", str(args.inducing), "--rounds", str(args.rounds), "--tol", str(args.tol)]
+    if args.converge:
+        jobs = [["--converge", str(args.converge)] + (["--exact"] if args.exact else [])]
+    elif args.held_out:
+        jobs = [["--held-out", str(args.held_out)]]
+    else:
+        jobs = []
+        for n_frames in args.frames:
+            if n_frames <= EXACT_LIMIT:
+                jobs.append(["--frames", str(n_frames), "--exact"])
+            jobs.append(["--frames", str(n_frames)])
+    for extra in jobs:
+        done = subprocess.run([sys.executable, __file__, "--child", *common, *extra], capture_output=True, text=True)
+        if done.returncode != 0:
+            emit(NAME, failed=" ".join(extra), error=done.stderr.strip().splitlines()[-1:])
+            continue
+        record = json.loads(done.stdout.strip().splitlines()[-1])
+        model = "exact" if record.get("inducing") is None else "sparse"
+        emit(NAME, model=model if not args.held_out else "exact vs sparse", **record)
+
+
+if __name__ == "__main__":
+    main()

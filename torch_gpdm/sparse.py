@@ -1,0 +1,179 @@
+"""Inducing-point GP terms: Titsias' collapsed variational bound and its predictive (SGPR).
+
+For a GP with kernel ``k``, noise ``s2 = 1/beta``, inputs ``U (N, d)``, targets ``B (N, C)`` and
+inducing inputs ``Z (M, d)``, the exact data term ``0.5 C logdet K + 0.5 tr(B' K^-1 B)`` is replaced
+by the negative of Titsias' (AISTATS 2009) collapsed lower bound:
+
+    0.5 C logdet(Q + s2 I) + 0.5 tr(B' (Q + s2 I)^-1 B) + C / (2 s2) tr(K - Q),
+    Q = K_NM K_MM^-1 K_MN  (noise-free), K with its noise left out of the trace.
+
+Why this bound and not DTC or FITC: it is a lower bound on the exact marginal likelihood for
+every ``Z``, so learning the inducing inputs can only tighten it (FITC can overfit them and
+underestimate the noise; Bauer, van der Wilk & Rasmussen, NeurIPS 2016), and with ``Z = U``
+it equals the exact term (up to the inducing jitter). Every product is ``(M, N)`` or smaller:
+O(N M^2) time and O(N M) memory; no ``(N, N)`` matrix is ever formed.
+
+With ``L L' = K_MM``, ``A = L^-1 K_MN / s``, ``L_B L_B' = I + A A'`` and ``c = L_B^-1 A B``:
+``logdet(Q + s2 I) = N ln s2 + 2 sum ln diag L_B`` and
+``tr(B' (Q + s2 I)^-1 B) = (|B|^2 - |c|^2) / s2`` (Woodbury).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import warnings
+
+import torch
+
+from .errors import JitterWarning
+from .linalg import safe_cholesky
+
+#: the jitter always added to K_MM, relative to its mean diagonal: keeps a kernel whose rank is
+#: below M (the linear kernel, near-duplicate inducing inputs) factorable in float64
+INDUCING_JITTER = {torch.float64: 1e-8, torch.float32: 1e-5}
+#: the inducing-point initialisations
+INDUCING_INITS = ("kmeans", "subset")
+
+
+def _inducing_factor(kernel, inducing: torch.Tensor, what: str, *, check: bool = False) -> torch.Tensor:
+    """Lower Cholesky factor of ``K_MM + jitter I`` (``(M, M)``); more jitter with a warning if needed."""
+    gram = kernel.cross(inducing, inducing)
+    jitter = INDUCING_JITTER.get(gram.dtype, 1e-5) * gram.diagonal().mean().detach().abs().clamp_min(1e-300)
+    eye = torch.eye(gram.shape[0], dtype=gram.dtype, device=gram.device)
+    factor = safe_cholesky(gram + jitter * eye, what=f"{what} at the inducing inputs (K_MM)")
+    # A pivot at the jitter's level: an inducing input (nearly) repeats others, so it adds nothing.
+    # (The linear kernel's K_MM has rank d < M by nature; only kernels with an RBF part are checked.)
+    # Checked once per predictor, not per objective evaluation: a smooth kernel passes through such
+    # pivots while it is being fitted.
+    if check and "gamma" in kernel.names:
+        pivots = factor.diagonal().detach() ** 2
+        collapsed = int((pivots < 2.0 * jitter.detach()).sum())
+        if collapsed:
+            warnings.warn(f"{collapsed} of the {gram.shape[0]} inducing inputs of the {what} have collapsed onto "
+                          "others (K_MM is singular but for its jitter): they add nothing; use fewer inducing points "
+                          "or fix them (learn_inducing=False)", JitterWarning, stacklevel=5)
+    return factor
+
+
+def _collapsed_parts(kernel, inputs, targets, inducing, what, check=False):
+    """``(L, L_B, A, c, noise)`` of the collapsed bound (see the module docstring)."""
+    noise = kernel.noise
+    factor = _inducing_factor(kernel, inducing, what, check=check)
+    cross = kernel.cross(inducing, inputs)  # (M, N)
+    scaled = torch.linalg.solve_triangular(factor, cross, upper=False) / noise.sqrt()  # A (M, N)
+    eye = torch.eye(inducing.shape[0], dtype=inputs.dtype, device=inputs.device)
+    inner = eye + scaled @ scaled.T
+    inner_factor = safe_cholesky(inner, what=f"{what} (inducing-point system I + A A')")
+    projected = torch.linalg.solve_triangular(inner_factor, scaled @ targets, upper=False)  # c (M, C)
+    return factor, inner_factor, scaled, projected, noise
+
+
+def collapsed_data_term(kernel, inputs: torch.Tensor, targets: torch.Tensor, inducing: torch.Tensor, *,
+                        what: str = "kernel matrix") -> torch.Tensor:
+    """The negative collapsed bound's data part (differentiable), in the units of the exact
+    :meth:`~torch_gpdm.kernels.Kernel.data_term`: ``inputs (N, d)``, ``targets (N, C)``,
+    ``inducing (M, d)``; constants ``0.5 C N ln 2pi`` left out as there."""
+    n_rows, n_cols = targets.shape
+    factor, inner_factor, scaled, projected, noise = _collapsed_parts(kernel, inputs, targets, inducing, what)
+    logdet = n_rows * torch.log(noise) + 2.0 * torch.log(inner_factor.diagonal()).sum()
+    quad = ((targets * targets).sum() - (projected * projected).sum()) / noise
+    trace = (kernel.diag(inputs).sum() - noise * (scaled * scaled).sum()) / noise
+    return 0.5 * n_cols * logdet + 0.5 * quad + 0.5 * n_cols * trace
+
+
+@torch.no_grad()
+def column_quadratic_forms(kernel, inputs, targets, inducing, *, what: str = "kernel matrix") -> torch.Tensor:
+    """``b_c' (Q + s2 I)^-1 b_c`` for each column of ``targets (N, C)``; shape ``(C,)``."""
+    _, _, _, projected, noise = _collapsed_parts(kernel, inputs, targets, inducing, what)
+    return ((targets * targets).sum(0) - (projected * projected).sum(0)) / noise
+
+
+class SparseConditionedGP:
+    """The collapsed bound's predictive (Titsias 2009, eq. 6): mean ``k_*M alpha`` and variance
+    ``k_** - k_*M (K_MM^-1 - Sigma) k_M* + s2`` with ``Sigma = (K_MM + K_MN K_NM / s2)^-1``.
+    Queries cost O(M^2) each, against O(N^2) for the exact GP. Same call as the exact predictor."""
+
+    def __init__(self, kernel, inputs: torch.Tensor, targets: torch.Tensor, inducing: torch.Tensor, *, what: str):
+        with torch.no_grad():
+            # a frozen copy: differentiable queries never reach the model's parameters
+            self.kernel = copy.deepcopy(kernel).requires_grad_(False)
+            self.inputs = inducing.detach()
+            factor, inner_factor, _, projected, noise = _collapsed_parts(
+                kernel, inputs.detach(), targets.detach(), self.inputs, what, check=True)
+            self.factor, self.inner_factor, self.noise = factor, inner_factor, noise.detach()
+            # alpha = L^-T L_B^-T c / s: the mean is one cross product
+            inner = torch.linalg.solve_triangular(inner_factor.T, projected, upper=True)
+            self.alpha = torch.linalg.solve_triangular(factor.T, inner, upper=True) / noise.sqrt()
+            ones = torch.ones(self.inputs.shape[0], dtype=self.inputs.dtype, device=self.inputs.device)
+            self.signs = torch.cat([ones, -ones])  # (2M,): see features
+
+    def whiten(self, cross_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(L^-1 k, L_B^-1 L^-1 k)`` for cross-covariances ``cross_t (..., M, B)``: the query
+        covariance is ``k_** - |first|^2 + |second|^2`` (column by column)."""
+        first = torch.linalg.solve_triangular(self.factor, cross_t, upper=False)
+        second = torch.linalg.solve_triangular(self.inner_factor, first, upper=False)
+        return first, second
+
+    def features(self, cross_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(F (..., 2M, B), signs (2M,))`` with the posterior covariance of two queries
+        ``k(a, b) - F_a' diag(signs) F_b``: the exact predictor's interface (``cross_t (..., M, B)``)."""
+        first, second = self.whiten(cross_t)
+        return torch.cat([first, second], dim=-2), self.signs
+
+    def __call__(self, query: torch.Tensor, *, with_variance: bool = True, differentiable: bool = False):
+        """Mean ``(..., C)`` and variance ``(...)`` (with the noise) at ``query (..., d)``;
+        ``differentiable=True`` keeps autograd's graph to ``query``."""
+        flat = query.reshape(-1, query.shape[-1])
+        cross = (self.kernel.cross if differentiable else self.kernel.predict_cross)(flat, self.inputs)  # (B, M)
+        mean = (cross @ self.alpha).reshape(*query.shape[:-1], -1)
+        if not with_variance:
+            return mean, None
+        first, second = self.whiten(cross.T)
+        variance = self.kernel.diag(flat) + self.noise - (first * first).sum(0) + (second * second).sum(0)
+        return mean, variance.clamp_min(self.noise).reshape(query.shape[:-1])
+
+
+def initial_inducing(points: torch.Tensor, count: int, *, method: str = "kmeans", iterations: int = 25,
+                     seed: int = 0) -> torch.Tensor:
+    """``count`` inducing inputs ``(M, d)`` for ``points (N, d)``: k-means centres (k-means++ start,
+    Lloyd iterations) or an evenly spaced subset of the rows; deterministic for a given ``seed``."""
+    if method not in INDUCING_INITS:
+        raise ValueError(f"inducing initialisation must be one of {INDUCING_INITS}, got {method!r}")
+    points = points.detach()
+    n_points = points.shape[0]
+    if not 1 <= count <= n_points:
+        raise ValueError(f"need 1 <= inducing points <= {n_points} rows, got {count}")
+    if method == "subset":
+        rows = torch.linspace(0, n_points - 1, count, device=points.device).round().long()
+        return points[rows].clone()
+    generator = torch.Generator(device="cpu").manual_seed(seed)
+    cpu = points.to("cpu")
+    centres = cpu[torch.randint(n_points, (1,), generator=generator)]
+    nearest = ((cpu - centres[0]) ** 2).sum(-1)
+    for _ in range(1, count):  # k-means++: each new centre drawn in proportion to its squared distance
+        weights = nearest.clamp_min(0.0)
+        row = torch.multinomial(weights / weights.sum(), 1, generator=generator) if weights.sum() > 0 else \
+            torch.randint(n_points, (1,), generator=generator)
+        centres = torch.cat([centres, cpu[row]])
+        nearest = torch.minimum(nearest, ((cpu - cpu[row]) ** 2).sum(-1))
+    for _ in range(iterations):
+        label = torch.cdist(cpu, centres).argmin(1)
+        sums = torch.zeros_like(centres).index_add_(0, label, cpu)
+        counts = torch.bincount(label, minlength=count).to(cpu.dtype).unsqueeze(1)
+        moved = torch.where(counts > 0, sums / counts.clamp_min(1.0), centres)  # an empty cluster stays put
+        if torch.allclose(moved, centres, rtol=0.0, atol=1e-12 * (1.0 + float(cpu.abs().max()))):
+            break
+        centres = moved
+    return centres.to(points.device)
+
+
+def check_inducing_count(count, n_rows: int) -> int | None:
+    """The inducing-point count to use for ``n_rows`` rows: ``None`` (exact) for ``None``;
+    ``ValueError`` for anything but a positive whole number."""
+    if count is None:
+        return None
+    if isinstance(count, bool) or not isinstance(count, (int, float)) or not math.isfinite(count) \
+            or not float(count).is_integer() or count < 1:
+        raise ValueError(f"inducing must be a positive whole number of inducing points (or None: exact), got {count!r}")
+    return int(count)
