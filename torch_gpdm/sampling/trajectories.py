@@ -26,9 +26,9 @@ from torch_gpdm.mcmc.hmc import HMCResult, HMCState, run_hmc
 
 from ..dynamics import DynamicsIndex
 from ..errors import GPDMNumericalError
+from ..mcmc import diagnostics
 from ..predict import conditioned_gp
 from ..sparse import collapsed_data_term
-from ..mcmc import diagnostics
 from .reparam import InnovationWhitening
 
 LOG_2PI = math.log(2.0 * math.pi)
