@@ -38,7 +38,7 @@ EXACT_LIMIT = 5000  # beyond it the exact model's (N, N) matrices take several G
 def flights(n_frames: int, seed: int = 0) -> list[np.ndarray]:
     """Synthetic flights of ``FLIGHT`` frames (the last one shorter) totalling ``n_frames``."""
     sizes = [FLIGHT] * (n_frames // FLIGHT) + ([n_frames % FLIGHT] if n_frames % FLIGHT else [])
-    return [synthetic_bat_flight(size, seed=seed + i).sequences[0].numpy() for i, size in enumerate(sizes)]
+    return [np.asarray(synthetic_bat_flight(size, seed=seed + i).sequences[0]) for i, size in enumerate(sizes)]
 
 
 def peak_mb() -> float:
@@ -77,7 +77,7 @@ def held_out(n_frames: int, inducing: int, rounds: int) -> dict:
     from torch_gpdm.reconstruct import reconstruct_missing
 
     train = flights(n_frames)
-    test = synthetic_bat_flight(400, seed=999).sequences[0].numpy()
+    test = np.asarray(synthetic_bat_flight(400, seed=999).sequences[0])
     hidden = np.arange(test.shape[1]) % 2 == 1
     observed = test.copy()
     observed[200:, hidden] = np.nan

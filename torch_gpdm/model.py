@@ -209,6 +209,8 @@ class GPDM(nn.Module):
             raise ValueError(f"w must have D={data_dim} entries, got {log_w.numel()}")
         self.log_w = nn.Parameter(log_w)
         self._init_inducing(check_inducing_count(inducing, n_frames), inducing_init, learn_inducing)
+        #: this process's share of frames and pairs in data-parallel training (torch_gpdm.distributed)
+        self.shard = None
 
     def _init_inducing(self, count: int | None, method: str, learn: bool) -> None:
         """``Z_obs``/``Z_dyn`` for a sparse model (``None`` for an exact one)."""
@@ -262,10 +264,12 @@ class GPDM(nn.Module):
         inducing = [z for z in (self.Z_obs, self.Z_dyn) if z is not None and z.requires_grad]
         return [self.obs_kernel.log_params, self.dyn_kernel.log_params, *inducing]
 
-    def _data_term(self, kernel, inputs, targets, inducing, what: str) -> torch.Tensor:
+    def _data_term(self, kernel, inputs, targets, inducing, what: str, rows: slice | None = None) -> torch.Tensor:
         if inducing is None:
             return kernel.data_term(inputs, targets, what=what)
-        return collapsed_data_term(kernel, inputs, targets, inducing, what=what)
+        if self.shard is None:
+            return collapsed_data_term(kernel, inputs, targets, inducing, what=what)
+        return collapsed_data_term(kernel, inputs[rows], targets[rows], inducing, what=what, reduce=self.shard.reduce)
 
     # ------------------------------------------------------------- objective
     def dynamics_pairs(self, latents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -284,14 +288,15 @@ class GPDM(nn.Module):
         n, d, q = self.n_frames, self.data_dim, self.latent_dim
         w = self.w
 
-        data_y = self._data_term(self.obs_kernel, X, Y * w, self.Z_obs, "observation kernel K_Y")
+        frames, pairs = (self.shard.frames, self.shard.pairs) if self.shard is not None else (None, None)
+        data_y = self._data_term(self.obs_kernel, X, Y * w, self.Z_obs, "observation kernel K_Y", frames)
         log_lik_y = -0.5 * d * n * LOG_2PI - data_y
         log_lik_y = log_lik_y + n * self.log_w.sum() + self.obs_kernel.log_prior(boxed=boxed_priors)
         log_lik_y = log_lik_y + d * math.log(2.0) - 0.5 * d * math.log(2.0 * math.pi * W_PRIOR_VARIANCE)
         log_lik_y = log_lik_y - 0.5 / W_PRIOR_VARIANCE * (w * w).sum()
 
         inputs, outputs = self.dynamics_pairs()
-        data_x = self._data_term(self.dyn_kernel, inputs, outputs, self.Z_dyn, "dynamics kernel K_X")
+        data_x = self._data_term(self.dyn_kernel, inputs, outputs, self.Z_dyn, "dynamics kernel K_X", pairs)
         n_pairs, n_seq = outputs.shape[0], self.lengths.numel()
         log_lik_dyn = -0.5 * q * n_pairs * LOG_2PI - data_x
         first = X[self.index.starts]
@@ -317,7 +322,10 @@ class GPDM(nn.Module):
             factor = safe_cholesky(self.obs_kernel.matrix(self.X), what="observation kernel K_Y")
             quad = (self.Y * torch.cholesky_solve(self.Y, factor)).sum(dim=0)
         else:
-            quad = column_quadratic_forms(self.obs_kernel, self.X, self.Y, self.Z_obs, what="observation kernel K_Y")
+            rows = self.shard.frames if self.shard is not None else slice(None)
+            quad = column_quadratic_forms(self.obs_kernel, self.X[rows], self.Y[rows], self.Z_obs,
+                                          what="observation kernel K_Y",
+                                          reduce=self.shard.reduce if self.shard is not None else None)
         w_sq = self.n_frames / (quad + 1.0 / W_PRIOR_VARIANCE)
         self.log_w.copy_(0.5 * torch.log(w_sq))
         return self.w

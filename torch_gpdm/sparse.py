@@ -69,24 +69,55 @@ def _collapsed_parts(kernel, inputs, targets, inducing, what, check=False):
     return factor, inner_factor, scaled, projected, noise
 
 
+def collapsed_statistics(kernel, inputs: torch.Tensor, targets: torch.Tensor, inducing: torch.Tensor, *,
+                         what: str = "kernel matrix") -> dict[str, torch.Tensor]:
+    """The bound's sums over rows, which add over any split of the rows (one rank's frames):
+    ``AA (M, M) = A A'``, ``AB (M, C) = A B``, ``BB (C,)`` the columns' ``|b|^2``, ``diag ()`` the sum
+    of ``k(u_i, u_i)`` and ``rows ()``. ``A`` depends on the rows only through ``K_MN``."""
+    factor = _inducing_factor(kernel, inducing, what)
+    scaled = torch.linalg.solve_triangular(factor, kernel.cross(inducing, inputs), upper=False) / kernel.noise.sqrt()
+    return {"AA": scaled @ scaled.T, "AB": scaled @ targets, "BB": (targets * targets).sum(0),
+            "diag": kernel.diag(inputs).sum(), "rows": torch.tensor(float(inputs.shape[0]), dtype=inputs.dtype,
+                                                                     device=inputs.device)}
+
+
+def _from_statistics(stats: dict, noise: torch.Tensor, what: str):
+    """``(log|I + A A'|, |c|^2 per column)`` from summed statistics."""
+    eye = torch.eye(stats["AA"].shape[0], dtype=stats["AA"].dtype, device=stats["AA"].device)
+    inner_factor = safe_cholesky(eye + stats["AA"], what=f"{what} (inducing-point system I + A A')")
+    projected = torch.linalg.solve_triangular(inner_factor, stats["AB"], upper=False)
+    return 2.0 * torch.log(inner_factor.diagonal()).sum(), (projected * projected).sum(0)
+
+
 def collapsed_data_term(kernel, inputs: torch.Tensor, targets: torch.Tensor, inducing: torch.Tensor, *,
-                        what: str = "kernel matrix") -> torch.Tensor:
+                        what: str = "kernel matrix", reduce=None) -> torch.Tensor:
     """The negative collapsed bound's data part (differentiable), in the units of the exact
     :meth:`~torch_gpdm.kernels.Kernel.data_term`: ``inputs (N, d)``, ``targets (N, C)``,
-    ``inducing (M, d)``; constants ``0.5 C N ln 2pi`` left out as there."""
-    n_rows, n_cols = targets.shape
-    factor, inner_factor, scaled, projected, noise = _collapsed_parts(kernel, inputs, targets, inducing, what)
-    logdet = n_rows * torch.log(noise) + 2.0 * torch.log(inner_factor.diagonal()).sum()
-    quad = ((targets * targets).sum() - (projected * projected).sum()) / noise
-    trace = (kernel.diag(inputs).sum() - noise * (scaled * scaled).sum()) / noise
+    ``inducing (M, d)``; constants ``0.5 C N ln 2pi`` left out as there.
+
+    ``reduce``: a function summing :func:`collapsed_statistics` over processes (each holding some of
+    the rows; :mod:`torch_gpdm.distributed`); ``None``: these rows are all of them."""
+    n_cols = targets.shape[1]
+    stats = collapsed_statistics(kernel, inputs, targets, inducing, what=what)
+    if reduce is not None:
+        stats = reduce(stats)
+    noise = kernel.noise
+    log_inner, projected_sq = _from_statistics(stats, noise, what)
+    logdet = stats["rows"] * torch.log(noise) + log_inner
+    quad = (stats["BB"].sum() - projected_sq.sum()) / noise
+    trace = (stats["diag"] - noise * stats["AA"].diagonal().sum()) / noise
     return 0.5 * n_cols * logdet + 0.5 * quad + 0.5 * n_cols * trace
 
 
 @torch.no_grad()
-def column_quadratic_forms(kernel, inputs, targets, inducing, *, what: str = "kernel matrix") -> torch.Tensor:
+def column_quadratic_forms(kernel, inputs, targets, inducing, *, what: str = "kernel matrix",
+                           reduce=None) -> torch.Tensor:
     """``b_c' (Q + s2 I)^-1 b_c`` for each column of ``targets (N, C)``; shape ``(C,)``."""
-    _, _, _, projected, noise = _collapsed_parts(kernel, inputs, targets, inducing, what)
-    return ((targets * targets).sum(0) - (projected * projected).sum(0)) / noise
+    stats = collapsed_statistics(kernel, inputs, targets, inducing, what=what)
+    if reduce is not None:
+        stats = reduce(stats)
+    _, projected_sq = _from_statistics(stats, kernel.noise, what)
+    return (stats["BB"] - projected_sq) / kernel.noise
 
 
 class SparseConditionedGP:

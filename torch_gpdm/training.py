@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import torch
 from tqdm.auto import tqdm
 
+from .distributed import sync_gradients
 from .dynamics import resolve_balance
 from .errors import GPDMNumericalError
 
@@ -113,8 +114,10 @@ class _Objective:
         self.history.evaluations += 1
         try:
             value = self.model.neg_log_posterior(self.balance, boxed_priors=True)
-            if torch.isfinite(value):
+            if torch.isfinite(value):  # the same value on every rank of a data-parallel fit
                 value.backward()
+                if getattr(self.model, "shard", None) is not None:
+                    sync_gradients(self.params)
                 if all(p.grad is None or torch.isfinite(p.grad).all() for p in self.params):
                     self.best = min(self.best, value.detach().item())
                     return value.detach()

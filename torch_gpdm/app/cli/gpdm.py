@@ -10,9 +10,11 @@ import time
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 
 from torch_gpdm import __version__
 from torch_gpdm.datasets import has_marker_header, load_motion
+from torch_gpdm.distributed import environment_world_size, init_from_environment, shard_model
 from torch_gpdm.files import write_csv, write_json
 from torch_gpdm.kernels import DYNAMICS_KERNELS
 from torch_gpdm.model import GPDM
@@ -52,7 +54,10 @@ def _load_data(args) -> MotionData:  # noqa: F821 - documented type
     return data
 
 
-def _fit_model(sequences, channels, args, *, progress: bool):
+def _fit_model(sequences, channels, args, *, progress: bool, distributed: bool = False):
+    device = args.device
+    if distributed and torch.device(device).type == "cuda":  # one GPU per rank
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
     model = GPDM(
         sequences,
         latent_dim=args.latent_dim,
@@ -63,8 +68,10 @@ def _fit_model(sequences, channels, args, *, progress: bool):
         inducing=args.inducing,
         inducing_init=args.inducing_init,
         learn_inducing=not args.fixed_inducing,
-        device=args.device,
+        device=device,
     )
+    if distributed:
+        shard_model(model)
     return fit(
         model,
         schedule=args.schedule,
@@ -106,18 +113,32 @@ def cmd_fit(args) -> int:
     check_outputs([Output("--out", args.out, owned=is_checkpoint_file, kind="a checkpoint"),
                    Output("--report", args.report, owned=not_binary_output, kind="a text file")],
                   [args.data, getattr(args, "asf", None)])
+    world = environment_world_size()
+    if world > 1 and args.inducing is None:
+        raise ValueError(f"a data-parallel fit over {world} processes needs --inducing M (the sparse GPDM): the exact "
+                         "objective does not split over frames")
     data = _load_data(args)
-    start = time.perf_counter()
-    model, history = _fit_model(data.sequences, data.channels, args, progress=args.progress)
-    seconds = time.perf_counter() - start
-    report = _report(model, history, str(args.data), seconds)
-    model.save(args.out, metadata={"source": str(args.data), "frame_rate": data.frame_rate, "fit": report})
-    if args.report:
-        write_json(args.report, report)
+    rank, world = init_from_environment(device=args.device)
+    try:
+        start = time.perf_counter()
+        model, history = _fit_model(data.sequences, data.channels, args, progress=args.progress and rank == 0,
+                                    distributed=world > 1)
+        seconds = time.perf_counter() - start
+        if rank == 0:  # every rank holds the same model: one writes it
+            report = _report(model, history, str(args.data), seconds)
+            report["processes"] = world
+            model.save(args.out, metadata={"source": str(args.data), "frame_rate": data.frame_rate, "fit": report})
+            if args.report:
+                write_json(args.report, report)
+    finally:
+        if world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+    if rank != 0:
+        return 0
     print(
         f"fitted {model.n_frames} frames x {model.data_dim} dims -> q={model.latent_dim}: objective "
         f"{history.final_objective:.6f} (balance {history.balance:g}) in {history.rounds} rounds, "
-        f"{seconds:.2f} s; wrote {args.out}"
+        f"{seconds:.2f} s" + (f" on {world} processes" if world > 1 else "") + f"; wrote {args.out}"
     )
     return 0
 
