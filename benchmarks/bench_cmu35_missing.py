@@ -79,16 +79,20 @@ def main() -> None:
             observed = standardised.copy()
             observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
             began = time.perf_counter()
-            filled = reconstruct_missing(result.model, observed).filled.numpy()
-            predicted = filled[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
-            errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
-            best = min(v[part][0] for k, v in PUBLISHED.items())
-            emit(NAME, method=label, part=part, SC=round(errors["SC"], 3), RA=round(errors["RA"], 3),
-                 target_SC=best, met=bool(errors["SC"] <= best), balance=balance,
-                 seconds=round(time.perf_counter() - began, 1))
-            if args.save and index == 0:
-                args.save.mkdir(parents=True, exist_ok=True)
-                np.save(args.save / f"{part}.npy", predicted)
+            # each frame's latent fitted on its own, then (from there) under the dynamics as well
+            per_frame = reconstruct_missing(result.model, observed, dynamics=False)
+            with_dynamics = reconstruct_missing(result.model, observed, start=per_frame.latents)
+            for how, reconstruction in (("per frame", per_frame), ("with dynamics", with_dynamics)):
+                filled = reconstruction.filled.numpy()
+                predicted = filled[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
+                errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+                best = min(v[part][0] for k, v in PUBLISHED.items())
+                emit(NAME, method=label, latents=how, part=part, SC=round(errors["SC"], 3), RA=round(errors["RA"], 3),
+                     target_SC=best, met=bool(errors["SC"] <= best), balance=balance,
+                     objective=round(reconstruction.objective, 2), seconds=round(time.perf_counter() - began, 1))
+                if args.save and index == 0 and how == "with dynamics":
+                    args.save.mkdir(parents=True, exist_ok=True)
+                    np.save(args.save / f"{part}.npy", predicted)
 
 if __name__ == "__main__":
     main()

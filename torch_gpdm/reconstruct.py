@@ -61,7 +61,7 @@ def _start(model, observe: ObservationMap, observed: torch.Tensor, seen: torch.T
 
 
 def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int = 20,
-                        iterations: int = 50) -> Reconstruction:
+                        iterations: int = 50, start=None) -> Reconstruction:
     """Fill the missing (NaN) entries of ``observed (T, D)`` with ``model`` (module docstring).
 
     Args:
@@ -70,6 +70,7 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
             dynamics tie it to its neighbours.
         dynamics: include the one-step dynamics density (``False``: each frame on its own).
         rounds, iterations: L-BFGS rounds and iterations per round.
+        start: initial latents ``(T, q)``; default each frame's best training latent (module docstring).
     Raises:
         ValueError: wrong shape, no observed entry at all, or a frame with nothing observed
             and ``dynamics=False``.
@@ -90,7 +91,14 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
     spec = model.spec
     weight = seen.to(dtype)
     target = torch.nan_to_num(observed)
-    latents = _start(model, observe, observed, seen).requires_grad_(True)
+    if start is None:
+        latents = _start(model, observe, observed, seen)
+    else:
+        latents = torch.as_tensor(start, dtype=dtype, device=device).detach().clone()
+        if latents.shape != (observed.shape[0], model.latent_dim) or not bool(torch.isfinite(latents).all()):
+            raise ValueError(f"start must be finite latents (T, q) = {(observed.shape[0], model.latent_dim)}, "
+                             f"got shape {tuple(latents.shape)}")
+    latents = latents.requires_grad_(True)
     optimizer = torch.optim.LBFGS([latents], max_iter=iterations, line_search_fn="strong_wolfe")
 
     def objective() -> torch.Tensor:

@@ -67,3 +67,20 @@ def test_bad_input_is_named(setting):
         reconstruct_missing(model, new[:, :4])
     with pytest.raises(ValueError, match="no entry"):
         reconstruct_missing(model, np.full((5, 6), np.nan))
+    with pytest.raises(ValueError, match="start must be"):
+        reconstruct_missing(model, new, start=np.zeros((3, 2)))
+
+
+def test_each_frame_fits_its_observed_entries_better_than_its_start(setting):
+    """The observation mean is differentiable in the latents: fitting moves each frame off its
+    nearest training latent towards its own observed entries (a frozen mean could not)."""
+    model, train, new = setting
+    observed = new.copy()
+    observed[:, [1, 4]] = np.nan
+    seen = np.isfinite(observed)
+    start = reconstruct_missing(model, observed, dynamics=False, rounds=1, iterations=1)
+    fitted = reconstruct_missing(model, observed, dynamics=False, start=start.latents)
+    def misfit(result):
+        return float(np.abs(result.mean.numpy()[seen] - new[seen]).mean())
+    assert misfit(fitted) < 0.9 * misfit(start)
+    assert fitted.objective < start.objective
