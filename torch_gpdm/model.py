@@ -208,7 +208,7 @@ class GPDM(nn.Module):
         if log_w.numel() != data_dim:
             raise ValueError(f"w must have D={data_dim} entries, got {log_w.numel()}")
         self.log_w = nn.Parameter(log_w)
-        self._init_inducing(check_inducing_count(inducing, n_frames), inducing_init, learn_inducing)
+        self._init_inducing(check_inducing_count(inducing), inducing_init, learn_inducing)
         #: this process's share of frames and pairs in data-parallel training (torch_gpdm.distributed)
         self.shard = None
 

@@ -199,9 +199,9 @@ def initial_inducing(points: torch.Tensor, count: int, *, method: str = "kmeans"
     return centres.to(points.device)
 
 
-def check_inducing_count(count, n_rows: int) -> int | None:
-    """The inducing-point count to use for ``n_rows`` rows: ``None`` (exact) for ``None``;
-    ``ValueError`` for anything but a positive whole number."""
+def check_inducing_count(count) -> int | None:
+    """``count`` as an int (``None``: the exact model); ``ValueError`` for anything but a positive
+    whole number."""
     if count is None:
         return None
     if isinstance(count, bool) or not isinstance(count, (int, float)) or not math.isfinite(count) \
