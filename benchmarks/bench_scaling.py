@@ -64,7 +64,12 @@ def converge(n_frames: int, inducing: int | None, rounds: int, tol: float) -> di
         warnings.simplefilter("ignore", UserWarning)
         model = GPDM(flights(n_frames), 3, inducing=inducing)
         start = time.perf_counter()
-        history = fit(model, rounds=rounds, tol=tol).history
+
+        def progress(round_index, objective):  # to stderr, so that a long run shows where it is
+            print(f"round {round_index + 1}: {objective:.4f} at {time.perf_counter() - start:.0f} s", file=sys.stderr,
+                  flush=True)
+
+        history = fit(model, rounds=rounds, tol=tol, callback=progress).history
     return {"frames": n_frames, "inducing": inducing, "fit_seconds": round(time.perf_counter() - start, 1),
             "rounds": history.rounds, "evaluations": history.evaluations, "converged": history.converged,
             "tol": tol, "objective": [round(history.objective[0], 2), round(history.final_objective, 2)],
@@ -135,9 +140,10 @@ def main() -> None:
                 jobs.append(["--frames", str(n_frames), "--exact"])
             jobs.append(["--frames", str(n_frames)])
     for extra in jobs:
-        done = subprocess.run([sys.executable, __file__, "--child", *common, *extra], capture_output=True, text=True)
+        done = subprocess.run([sys.executable, __file__, "--child", *common, *extra], stdout=subprocess.PIPE,
+                              stderr=None if args.converge else subprocess.PIPE, text=True)
         if done.returncode != 0:
-            emit(NAME, failed=" ".join(extra), error=done.stderr.strip().splitlines()[-1:])
+            emit(NAME, failed=" ".join(extra), error=(done.stderr or "").strip().splitlines()[-1:])
             continue
         record = json.loads(done.stdout.strip().splitlines()[-1])
         model = "exact" if record.get("inducing") is None else "sparse"

@@ -86,6 +86,11 @@ class Kernel(nn.Module):
         """Noise-free prior variance ``k(a_i, a_i)``, shape ``(..., M)``."""
         raise NotImplementedError
 
+    def wide_cross(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """:meth:`cross` for ``a (M, d)``, ``b (N, d)`` with many more columns than rows (the sparse
+        bound's ``K_MN``), differentiable, in as few passes over the result as autograd allows."""
+        return self.cross(a, b)
+
     @torch.no_grad()
     def predict_cross(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         """:meth:`cross` for ``a (M, d)``, ``b (N, d)`` without autograd, in as few passes over
@@ -142,6 +147,11 @@ class RBFKernel(Kernel):
         gamma, amp, _ = self.params
         return _rbf_predict_cross(a, b, gamma, amp)
 
+    def wide_cross(self, a, b):
+        gamma, amp, _ = self.params
+        left, right = _rbf_exponent_factors(a, b, gamma, amp)
+        return torch.exp(left @ right.T)  # exponent in one thin matmul: two passes forward, three back
+
 
 class LinearKernel(Kernel):
     """``lin * a . b``; parameters ``[lin, beta]``."""
@@ -182,6 +192,11 @@ class LinearRBFKernel(Kernel):
     def predict_cross(self, a, b):
         lin, gamma, amp, _ = self.params
         return _rbf_predict_cross(a, b, gamma, amp).addmm_(a, b.T, alpha=float(lin))
+
+    def wide_cross(self, a, b):
+        lin, gamma, amp, _ = self.params
+        left, right = _rbf_exponent_factors(a, b, gamma, amp)
+        return torch.exp(left @ right.T) + (lin * a) @ b.T
 
 
 #: dynamics kernels by user-facing name and by the original code's ``modelType(3)``

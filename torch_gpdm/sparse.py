@@ -60,7 +60,7 @@ def _collapsed_parts(kernel, inputs, targets, inducing, what, check=False):
     """``(L, L_B, A, c, noise)`` of the collapsed bound (see the module docstring)."""
     noise = kernel.noise
     factor = _inducing_factor(kernel, inducing, what, check=check)
-    cross = kernel.cross(inducing, inputs)  # (M, N)
+    cross = kernel.wide_cross(inducing, inputs)  # (M, N)
     scaled = torch.linalg.solve_triangular(factor, cross, upper=False) / noise.sqrt()  # A (M, N)
     eye = torch.eye(inducing.shape[0], dtype=inputs.dtype, device=inputs.device)
     inner = eye + scaled @ scaled.T
@@ -75,10 +75,35 @@ def collapsed_statistics(kernel, inputs: torch.Tensor, targets: torch.Tensor, in
     ``AA (M, M) = A A'``, ``AB (M, C) = A B``, ``BB (C,)`` the columns' ``|b|^2``, ``diag ()`` the sum
     of ``k(u_i, u_i)`` and ``rows ()``. ``A`` depends on the rows only through ``K_MN``."""
     factor = _inducing_factor(kernel, inducing, what)
-    scaled = torch.linalg.solve_triangular(factor, kernel.cross(inducing, inputs), upper=False) / kernel.noise.sqrt()
-    return {"AA": scaled @ scaled.T, "AB": scaled @ targets, "BB": (targets * targets).sum(0),
+    cross = kernel.wide_cross(inducing, inputs)  # K_MN (M, N)
+    noise = kernel.noise  # divided out of the small products, not the (M, N) one
+    if cross.dtype == torch.float64:
+        # A A' s2 = L^-1 (K_MN K_NM) L^-T: one pass over K_MN each way instead of a wide triangular
+        # solve and its backward (3x faster at N = 20,000). Round-off grows with cond(K_MM), at most
+        # 1/jitter = 1e8, so A A' keeps ~8 digits; float32 takes the solve below.
+        half = torch.linalg.solve_triangular(factor, _RowGram.apply(cross), upper=False)
+        products = torch.linalg.solve_triangular(factor, half.T, upper=False)
+        projected = torch.linalg.solve_triangular(factor, cross @ targets, upper=False)
+    else:
+        solved = torch.linalg.solve_triangular(factor, cross, upper=False)
+        products, projected = solved @ solved.T, solved @ targets
+    return {"AA": products / noise, "AB": projected / noise.sqrt(), "BB": (targets * targets).sum(0),
             "diag": kernel.diag(inputs).sum(), "rows": torch.tensor(float(inputs.shape[0]), dtype=inputs.dtype,
                                                                      device=inputs.device)}
+
+
+class _RowGram(torch.autograd.Function):
+    """``X X'`` for ``X (M, N)``, whose backward is one product ``(G + G') X`` (autograd's takes two)."""
+
+    @staticmethod
+    def forward(ctx, rows):
+        ctx.save_for_backward(rows)
+        return rows @ rows.T
+
+    @staticmethod
+    def backward(ctx, grad):
+        (rows,) = ctx.saved_tensors
+        return (grad + grad.T) @ rows
 
 
 def _from_statistics(stats: dict, noise: torch.Tensor, what: str):
