@@ -15,7 +15,8 @@ O(N M^2) time and O(N M) memory; no ``(N, N)`` matrix is ever formed.
 
 With ``L L' = K_MM``, ``A = L^-1 K_MN / s``, ``L_B L_B' = I + A A'`` and ``c = L_B^-1 A B``:
 ``logdet(Q + s2 I) = N ln s2 + 2 sum ln diag L_B`` and
-``tr(B' (Q + s2 I)^-1 B) = (|B|^2 - |c|^2) / s2`` (Woodbury).
+``tr(B' (Q + s2 I)^-1 B) = (|B|^2 - |c|^2) / s2`` (Woodbury). ``A A'`` and ``A B`` are sums over rows
+(:func:`collapsed_statistics`), so they add across processes.
 """
 
 from __future__ import annotations
@@ -36,12 +37,13 @@ INDUCING_JITTER = {torch.float64: 1e-8, torch.float32: 1e-5}
 INDUCING_INITS = ("kmeans", "subset")
 
 
-def _inducing_factor(kernel, inducing: torch.Tensor, what: str, *, check: bool = False) -> torch.Tensor:
-    """Lower Cholesky factor of ``K_MM + jitter I`` (``(M, M)``); more jitter with a warning if needed."""
+def _inducing_factor(kernel, inducing: torch.Tensor, what: str, *, check: bool = False):
+    """``(K_MM + jitter I, its lower Cholesky factor)``, both ``(M, M)``; more jitter with a warning if needed."""
     gram = kernel.cross(inducing, inducing)
     jitter = INDUCING_JITTER.get(gram.dtype, 1e-5) * gram.diagonal().mean().detach().abs().clamp_min(1e-300)
     eye = torch.eye(gram.shape[0], dtype=gram.dtype, device=gram.device)
-    factor = safe_cholesky(gram + jitter * eye, what=f"{what} at the inducing inputs (K_MM)")
+    gram = gram + jitter * eye
+    factor = safe_cholesky(gram, what=f"{what} at the inducing inputs (K_MM)")
     # A pivot at the jitter's level: an inducing input (nearly) repeats others, so it adds nothing.
     # (The linear kernel's K_MM has rank d < M by nature; only kernels with an RBF part are checked.)
     # Checked once per predictor, not per objective evaluation: a smooth kernel passes through such
@@ -53,13 +55,13 @@ def _inducing_factor(kernel, inducing: torch.Tensor, what: str, *, check: bool =
             warnings.warn(f"{collapsed} of the {gram.shape[0]} inducing inputs of the {what} have collapsed onto "
                           "others (K_MM is singular but for its jitter): they add nothing; use fewer inducing points "
                           "or fix them (learn_inducing=False)", JitterWarning, stacklevel=5)
-    return factor
+    return gram, factor
 
 
 def _collapsed_parts(kernel, inputs, targets, inducing, what, check=False):
     """``(L, L_B, A, c, noise)`` of the collapsed bound (see the module docstring)."""
     noise = kernel.noise
-    factor = _inducing_factor(kernel, inducing, what, check=check)
+    _, factor = _inducing_factor(kernel, inducing, what, check=check)
     cross = kernel.wide_cross(inducing, inputs)  # (M, N)
     scaled = torch.linalg.solve_triangular(factor, cross, upper=False) / noise.sqrt()  # A (M, N)
     eye = torch.eye(inducing.shape[0], dtype=inputs.dtype, device=inputs.device)
@@ -70,48 +72,50 @@ def _collapsed_parts(kernel, inputs, targets, inducing, what, check=False):
 
 
 def collapsed_statistics(kernel, inputs: torch.Tensor, targets: torch.Tensor, inducing: torch.Tensor, *,
-                         what: str = "kernel matrix") -> dict[str, torch.Tensor]:
+                         what: str = "kernel matrix") -> dict:
     """The bound's sums over rows, which add over any split of the rows (one rank's frames):
     ``AA (M, M) = A A'``, ``AB (M, C) = A B``, ``BB (C,)`` the columns' ``|b|^2``, ``diag ()`` the sum
-    of ``k(u_i, u_i)`` and ``rows ()``. ``A`` depends on the rows only through ``K_MN``."""
-    factor = _inducing_factor(kernel, inducing, what)
+    of ``k(u_i, u_i)`` and ``rows ()``, with ``A = L^-1 K_MN / s``."""
+    _, factor = _inducing_factor(kernel, inducing, what)
     cross = kernel.wide_cross(inducing, inputs)  # K_MN (M, N)
+    products, projected = _WhitenedProducts.apply(factor, cross, targets)
     noise = kernel.noise  # divided out of the small products, not the (M, N) one
-    if cross.dtype == torch.float64:
-        # A A' s2 = L^-1 (K_MN K_NM) L^-T: one pass over K_MN each way instead of a wide triangular
-        # solve and its backward (3x faster at N = 20,000). Round-off grows with cond(K_MM), at most
-        # 1/jitter = 1e8, so A A' keeps ~8 digits; float32 takes the solve below.
-        half = torch.linalg.solve_triangular(factor, _RowGram.apply(cross), upper=False)
-        products = torch.linalg.solve_triangular(factor, half.T, upper=False)
-        projected = torch.linalg.solve_triangular(factor, cross @ targets, upper=False)
-    else:
-        solved = torch.linalg.solve_triangular(factor, cross, upper=False)
-        products, projected = solved @ solved.T, solved @ targets
     return {"AA": products / noise, "AB": projected / noise.sqrt(), "BB": (targets * targets).sum(0),
-            "diag": kernel.diag(inputs).sum(), "rows": torch.tensor(float(inputs.shape[0]), dtype=inputs.dtype,
-                                                                     device=inputs.device)}
+            "diag": kernel.diag(inputs).sum(),
+            "rows": torch.tensor(float(inputs.shape[0]), dtype=inputs.dtype, device=inputs.device)}
 
 
-class _RowGram(torch.autograd.Function):
-    """``X X'`` for ``X (M, N)``, whose backward is one product ``(G + G') X`` (autograd's takes two)."""
+class _WhitenedProducts(torch.autograd.Function):
+    """``(S S', S B)`` with ``S = L^-1 K`` for a lower factor ``L (M, M)``, ``K (M, N)``, ``B (N, C)``.
+
+    The stable route (a triangular solve, as GPflow's SGPR; forming ``K K'`` first loses the digits
+    that a near-singular ``K_MM`` needs, by cond(K_MM) ~ 1e10 for a fitted dynamics GP), with a
+    backward of three passes over ``(M, N)`` matrices where autograd takes four and keeps ``K``:
+    ``dS = (G + G') S + G_B B'``, ``dK = L^-T dS``, ``dL = -tril(dK S')``."""
 
     @staticmethod
-    def forward(ctx, rows):
-        ctx.save_for_backward(rows)
-        return rows @ rows.T
+    def forward(ctx, factor, cross, targets):
+        solved = torch.linalg.solve_triangular(factor, cross, upper=False)  # S (M, N)
+        ctx.save_for_backward(factor, solved, targets)
+        return solved @ solved.T, solved @ targets
 
     @staticmethod
-    def backward(ctx, grad):
-        (rows,) = ctx.saved_tensors
-        return (grad + grad.T) @ rows
+    def backward(ctx, grad_products, grad_projected):
+        factor, solved, targets = ctx.saved_tensors
+        grad_solved = (grad_products + grad_products.T) @ solved + grad_projected @ targets.T
+        grad_cross = torch.linalg.solve_triangular(factor.T, grad_solved, upper=True)
+        grad_factor = -torch.tril(grad_cross @ solved.T) if ctx.needs_input_grad[0] else None
+        grad_targets = solved.T @ grad_projected if ctx.needs_input_grad[2] else None
+        return grad_factor, grad_cross, grad_targets
 
 
 def _from_statistics(stats: dict, noise: torch.Tensor, what: str):
-    """``(log|I + A A'|, |c|^2 per column)`` from summed statistics."""
+    """``(logdet(Q + s2 I), |c|^2 per column, tr Q)`` from summed statistics (module docstring)."""
     eye = torch.eye(stats["AA"].shape[0], dtype=stats["AA"].dtype, device=stats["AA"].device)
     inner_factor = safe_cholesky(eye + stats["AA"], what=f"{what} (inducing-point system I + A A')")
     projected = torch.linalg.solve_triangular(inner_factor, stats["AB"], upper=False)
-    return 2.0 * torch.log(inner_factor.diagonal()).sum(), (projected * projected).sum(0)
+    logdet = stats["rows"] * torch.log(noise) + 2.0 * torch.log(inner_factor.diagonal()).sum()
+    return logdet, (projected * projected).sum(0), noise * stats["AA"].diagonal().sum()
 
 
 def collapsed_data_term(kernel, inputs: torch.Tensor, targets: torch.Tensor, inducing: torch.Tensor, *,
@@ -127,10 +131,9 @@ def collapsed_data_term(kernel, inputs: torch.Tensor, targets: torch.Tensor, ind
     if reduce is not None:
         stats = reduce(stats)
     noise = kernel.noise
-    log_inner, projected_sq = _from_statistics(stats, noise, what)
-    logdet = stats["rows"] * torch.log(noise) + log_inner
+    logdet, projected_sq, explained = _from_statistics(stats, noise, what)
     quad = (stats["BB"].sum() - projected_sq.sum()) / noise
-    trace = (stats["diag"] - noise * stats["AA"].diagonal().sum()) / noise
+    trace = (stats["diag"] - explained) / noise
     return 0.5 * n_cols * logdet + 0.5 * quad + 0.5 * n_cols * trace
 
 
@@ -141,7 +144,7 @@ def column_quadratic_forms(kernel, inputs, targets, inducing, *, what: str = "ke
     stats = collapsed_statistics(kernel, inputs, targets, inducing, what=what)
     if reduce is not None:
         stats = reduce(stats)
-    _, projected_sq = _from_statistics(stats, kernel.noise, what)
+    _, projected_sq, _ = _from_statistics(stats, kernel.noise, what)
     return (stats["BB"] - projected_sq) / kernel.noise
 
 

@@ -102,13 +102,15 @@ def test_bound_gradients_match_finite_differences():
     inducing = torch.tensor(inducing, requires_grad=True)
     log_params = torch.tensor(np.log([0.4, 1.5, 0.7, 80.0]), requires_grad=True)
 
-    def value(x, z, lp):
+    outputs = torch.tensor(targets, requires_grad=True)  # the dynamics GP's targets are latents too
+
+    def value(x, z, lp, b):
         kernel = LinearRBFKernel([1.0, 1.0, 1.0, 1.0])
         del kernel.log_params
         kernel.log_params = lp  # a plain tensor: gradcheck differentiates through it
-        return collapsed_data_term(kernel, x, torch.tensor(targets), z)
+        return collapsed_data_term(kernel, x, b, z)
 
-    assert torch.autograd.gradcheck(value, (inputs, inducing, log_params), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(value, (inputs, inducing, log_params, outputs), eps=1e-6, atol=1e-5)
 
 
 @pytest.mark.parametrize("name", ["rbf", "linear+rbf"])
