@@ -37,8 +37,8 @@ INDUCING_JITTER = {torch.float64: 1e-8, torch.float32: 1e-5}
 INDUCING_INITS = ("kmeans", "subset")
 
 
-def _inducing_factor(kernel, inducing: torch.Tensor, what: str, *, check: bool = False):
-    """``(K_MM + jitter I, its lower Cholesky factor)``, both ``(M, M)``; more jitter with a warning if needed."""
+def _inducing_factor(kernel, inducing: torch.Tensor, what: str, *, check: bool = False) -> torch.Tensor:
+    """Lower Cholesky factor ``(M, M)`` of ``K_MM + jitter I``; more jitter with a warning if needed."""
     gram = kernel.cross(inducing, inducing)
     jitter = INDUCING_JITTER.get(gram.dtype, 1e-5) * gram.diagonal().mean().detach().abs().clamp_min(1e-300)
     eye = torch.eye(gram.shape[0], dtype=gram.dtype, device=gram.device)
@@ -55,20 +55,7 @@ def _inducing_factor(kernel, inducing: torch.Tensor, what: str, *, check: bool =
             warnings.warn(f"{collapsed} of the {gram.shape[0]} inducing inputs of the {what} have collapsed onto "
                           "others (K_MM is singular but for its jitter): they add nothing; use fewer inducing points "
                           "or fix them (learn_inducing=False)", JitterWarning, stacklevel=5)
-    return gram, factor
-
-
-def _collapsed_parts(kernel, inputs, targets, inducing, what, check=False):
-    """``(L, L_B, A, c, noise)`` of the collapsed bound (see the module docstring)."""
-    noise = kernel.noise
-    _, factor = _inducing_factor(kernel, inducing, what, check=check)
-    cross = kernel.wide_cross(inducing, inputs)  # (M, N)
-    scaled = torch.linalg.solve_triangular(factor, cross, upper=False) / noise.sqrt()  # A (M, N)
-    eye = torch.eye(inducing.shape[0], dtype=inputs.dtype, device=inputs.device)
-    inner = eye + scaled @ scaled.T
-    inner_factor = safe_cholesky(inner, what=f"{what} (inducing-point system I + A A')")
-    projected = torch.linalg.solve_triangular(inner_factor, scaled @ targets, upper=False)  # c (M, C)
-    return factor, inner_factor, scaled, projected, noise
+    return factor
 
 
 def collapsed_statistics(kernel, inputs: torch.Tensor, targets: torch.Tensor, inducing: torch.Tensor, *,
@@ -76,7 +63,7 @@ def collapsed_statistics(kernel, inputs: torch.Tensor, targets: torch.Tensor, in
     """The bound's sums over rows, which add over any split of the rows (one rank's frames):
     ``AA (M, M) = A A'``, ``AB (M, C) = A B``, ``BB (C,)`` the columns' ``|b|^2``, ``diag ()`` the sum
     of ``k(u_i, u_i)`` and ``rows ()``, with ``A = L^-1 K_MN / s``."""
-    _, factor = _inducing_factor(kernel, inducing, what)
+    factor = _inducing_factor(kernel, inducing, what)
     cross = kernel.wide_cross(inducing, inputs)  # K_MN (M, N)
     products, projected = _WhitenedProducts.apply(factor, cross, targets)
     noise = kernel.noise  # divided out of the small products, not the (M, N) one
@@ -109,11 +96,16 @@ class _WhitenedProducts(torch.autograd.Function):
         return grad_factor, grad_cross, grad_targets
 
 
-def _from_statistics(stats: dict, noise: torch.Tensor, what: str):
-    """``(logdet(Q + s2 I), |c|^2 per column, tr Q)`` from summed statistics (module docstring)."""
+def _inner_system(stats: dict, what: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(L_B, c)``: the factor of ``I + A A'`` ``(M, M)`` and ``c = L_B^-1 A B`` ``(M, C)``."""
     eye = torch.eye(stats["AA"].shape[0], dtype=stats["AA"].dtype, device=stats["AA"].device)
     inner_factor = safe_cholesky(eye + stats["AA"], what=f"{what} (inducing-point system I + A A')")
-    projected = torch.linalg.solve_triangular(inner_factor, stats["AB"], upper=False)
+    return inner_factor, torch.linalg.solve_triangular(inner_factor, stats["AB"], upper=False)
+
+
+def _from_statistics(stats: dict, noise: torch.Tensor, what: str):
+    """``(logdet(Q + s2 I), |c|^2 per column, tr Q)`` from summed statistics (module docstring)."""
+    inner_factor, projected = _inner_system(stats, what)
     logdet = stats["rows"] * torch.log(noise) + 2.0 * torch.log(inner_factor.diagonal()).sum()
     return logdet, (projected * projected).sum(0), noise * stats["AA"].diagonal().sum()
 
@@ -158,8 +150,10 @@ class SparseConditionedGP:
             # a frozen copy: differentiable queries never reach the model's parameters
             self.kernel = copy.deepcopy(kernel).requires_grad_(False)
             self.inputs = inducing.detach()
-            factor, inner_factor, _, projected, noise = _collapsed_parts(
-                kernel, inputs.detach(), targets.detach(), self.inputs, what, check=True)
+            noise = kernel.noise
+            factor = _inducing_factor(kernel, self.inputs, what, check=True)
+            stats = collapsed_statistics(kernel, inputs.detach(), targets.detach(), self.inputs, what=what)
+            inner_factor, projected = _inner_system(stats, what)
             self.factor, self.inner_factor, self.noise = factor, inner_factor, noise.detach()
             # alpha = L^-T L_B^-T c / s: the mean is one cross product
             inner = torch.linalg.solve_triangular(inner_factor.T, projected, upper=True)
