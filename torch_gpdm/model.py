@@ -423,18 +423,8 @@ class GPDM(nn.Module):
             )
         if config.get("inducing") is not None and model.inducing is None:
             raise ValueError(f"the config has {config['inducing']} inducing points for {model.n_frames} frames")
-        model._resize_inducing(state)
         model.load_state_dict(state, strict=True)
         return model
-
-    def _resize_inducing(self, state: dict) -> None:
-        """Give ``Z_dyn`` the stored shape, which a refit may not share with a fresh model's."""
-        stored = state.get("Z_dyn")
-        if self.Z_dyn is not None and stored is not None and stored.shape != self.Z_dyn.shape:
-            if stored.ndim != 2 or stored.shape[1] != self.Z_dyn.shape[1]:
-                raise ValueError(f"stored dynamics inducing inputs have shape {tuple(stored.shape)}, "
-                                 f"expected (M, {self.Z_dyn.shape[1]})")
-            self.Z_dyn = nn.Parameter(stored.clone(), requires_grad=self.Z_dyn.requires_grad)
 
     # ---------------------------------------------------- the original's arrays
     @property

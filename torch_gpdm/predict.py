@@ -65,7 +65,7 @@ class _ConditionedGP:
         mean = cross @ self.alpha
         if not with_variance:
             return mean, None
-        solved = torch.linalg.solve_triangular(self.factor, cross.T, upper=False)  # (N, B)
+        solved, _ = self.features(cross.T)  # (N, B)
         variance = self.kernel.diag(block) + self.noise - (solved * solved).sum(0)
         # Round-off can push a tiny variance below the noise floor; never below it.
         return mean, variance.clamp_min(self.noise)

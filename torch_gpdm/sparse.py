@@ -63,7 +63,11 @@ def collapsed_statistics(kernel, inputs: torch.Tensor, targets: torch.Tensor, in
     """The bound's sums over rows, which add over any split of the rows (one rank's frames):
     ``AA (M, M) = A A'``, ``AB (M, C) = A B``, ``BB (C,)`` the columns' ``|b|^2``, ``diag ()`` the sum
     of ``k(u_i, u_i)`` and ``rows ()``, with ``A = L^-1 K_MN / s``."""
-    factor = _inducing_factor(kernel, inducing, what)
+    return _statistics(kernel, _inducing_factor(kernel, inducing, what), inputs, targets, inducing)
+
+
+def _statistics(kernel, factor, inputs, targets, inducing) -> dict:
+    """:func:`collapsed_statistics` given the inducing factor ``L``."""
     cross = kernel.wide_cross(inducing, inputs)  # K_MN (M, N)
     products, projected = _WhitenedProducts.apply(factor, cross, targets)
     noise = kernel.noise  # divided out of the small products, not the (M, N) one
@@ -152,7 +156,7 @@ class SparseConditionedGP:
             self.inputs = inducing.detach()
             noise = kernel.noise
             factor = _inducing_factor(kernel, self.inputs, what, check=True)
-            stats = collapsed_statistics(kernel, inputs.detach(), targets.detach(), self.inputs, what=what)
+            stats = _statistics(kernel, factor, inputs.detach(), targets.detach(), self.inputs)
             inner_factor, projected = _inner_system(stats, what)
             self.factor, self.inner_factor, self.noise = factor, inner_factor, noise.detach()
             # alpha = L^-T L_B^-T c / s: the mean is one cross product
