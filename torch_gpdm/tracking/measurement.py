@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["PosedMeasurement", "fit_rigid", "rotation_matrix", "weighted_rigid"]
+__all__ = ["PosedMeasurement", "fit_rigid", "rotation_matrix", "rotation_vector", "weighted_rigid"]
 
 
 def rotation_matrix(rotvec: torch.Tensor) -> torch.Tensor:
@@ -26,6 +26,20 @@ def rotation_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     zero = torch.zeros_like(x)
     skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*rotvec.shape[:-1], 3, 3)
     return torch.linalg.matrix_exp(skew)
+
+
+def rotation_vector(rotation: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors ``(..., 3)`` (axis * angle) of rotation matrices ``(..., 3, 3)``, the
+    inverse of :func:`rotation_matrix` for angles below pi (the axis of a half turn is ill-defined;
+    frame-to-frame rotations stay far from it)."""
+    skew = torch.stack([rotation[..., 2, 1] - rotation[..., 1, 2], rotation[..., 0, 2] - rotation[..., 2, 0],
+                        rotation[..., 1, 0] - rotation[..., 0, 1]], dim=-1) / 2  # sin(angle) * axis
+    cosine = ((rotation.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+    angle = torch.atan2(skew.norm(dim=-1), cosine)
+    # angle / sin(angle), by its series near zero (the exact ratio is 0/0 there)
+    small = angle < 1e-4
+    ratio = torch.where(small, 1 + angle**2 / 6, angle / torch.where(small, torch.ones_like(angle), torch.sin(angle)))
+    return skew * ratio[..., None]
 
 
 def weighted_rigid(source: torch.Tensor, target: torch.Tensor, weight: torch.Tensor):
