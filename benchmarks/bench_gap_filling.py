@@ -1,5 +1,6 @@
-"""Long marker gaps on held-out real flights: the GPDM prior (``torch-gpdm track``'s filling)
-against linear and spline interpolation and PCA gap filling (Gløersen & Federolf 2016).
+"""Long marker gaps on held-out real flights: the GPDM prior (``torch-gpdm track``'s filling) and
+the body-frame GPDM's smoother against linear and spline interpolation and PCA gap filling
+(Gløersen & Federolf 2016).
 
 Leave-one-out over Cynopterus 01-06 (``--trials``): each trial runs through the pipeline
 (``--every 8``, about 120 fps; its joint fit cached in ``--out``, one folder per file), and the prior for trial k is a
@@ -9,7 +10,12 @@ displacement, as a prior that places markers needs). In trial k a wingtip (``t3R
 of the trial, and each method fills it from the rest: the prior by tracking the trial (labelled,
 :func:`torch_gpdm.app.marker_tracking.track_marker_trajectories`: a causal filter, the frames
 before the gap and the other markers during it), interpolation from both sides of the gap, PCA
-from the trial's own marker inter-correlations. Scored: the median Euclidean error (cm) over the
+from the trial's own marker inter-correlations; ``gpdm_body_frame``: the body-frame GPDM of
+``bench_tracking_prior.py`` (the other trials' shared limb markers in the torso's frame, with the
+frame's motion) filling the whole trial offline
+(:meth:`torch_gpdm.tracking.BodyFramePrior.fill`: the latents fitted under the dynamics over the
+trial, the model's coordinates shifted by the trial's own residual interpolated across the gap).
+Scored: the median Euclidean error (cm) over the
 hidden values that the data has. Caveat: the held-out trial's skeleton is calibrated on that
 whole trial (by its own pipeline run), for the prior alone.
 
@@ -25,13 +31,16 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from capture.files import MarkerTrajectories
 from capture.gapfill import interpolate_gaps, pca_fill
 from torch_gpdm.app.marker_tracking import track_marker_trajectories
+from torch_gpdm.tracking import BodyFramePrior
 
 from _common import SHARED_DATA, emit, require
 from _flights import load_flight, train_prior
+from bench_tracking_prior import body_frame_names, body_frame_prediction, body_frame_training, train_body_frame_prior
 
 NAME = "gap_filling"
 DATA = SHARED_DATA / "bat_brown_aeml_kinematics"
@@ -53,7 +62,14 @@ def main() -> None:
     totals: dict[tuple[int, str], list[float]] = {}
     for trial, flight in flights.items():
         started = time.perf_counter()
-        prior = train_prior([f for t, f in flights.items() if t != trial], EVERY, rounds=args.rounds)
+        others = [f for t, f in flights.items() if t != trial]
+        prior = train_prior(others, EVERY, rounds=args.rounds)
+        limbs = body_frame_names(others)
+        body = None
+        if limbs is not None and body_frame_names(others + [flight]) is not None:
+            body = BodyFramePrior(train_body_frame_prior(body_frame_training(others, limbs, EVERY, motion=True), limbs,
+                                                         motion=True, latent_dim=3, balance="auto",
+                                                         rounds=args.rounds), [0, 1, 2], range(3, 3 + len(limbs)))
         tree, wingbeat = flight.tree, flight.wingbeat_frames / EVERY
         truth = flight.markers.rows(None, None, EVERY)
         columns = [truth.names.index(n) for n in hidden_names]
@@ -73,6 +89,11 @@ def main() -> None:
                 tracked = track_marker_trajectories(MarkerTrajectories(truth.names, gappy, truth.frames), prior, tree)
             fills = {"gpdm_prior": tracked.points, "linear": interpolate_gaps(gappy, method="linear"),
                      "spline": interpolate_gaps(gappy, method="spline"), "pca": pca}
+            if body is not None:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    fills["gpdm_body_frame"] = body_frame_prediction(body, torch.as_tensor(gappy), list(truth.names),
+                                                                     limbs, fill=True).numpy()
             for method, filled in fills.items():
                 error = np.linalg.norm(filled[gap][:, columns] - truth.points[gap][:, columns], axis=-1)[scored]
                 totals.setdefault((beats, method), []).extend(error.tolist())
@@ -85,6 +106,9 @@ def main() -> None:
              median_cm={m: round(v, 3) for m, v in medians.items()},
              prior_over_spline=round(medians["gpdm_prior"] / medians["spline"], 2),
              prior_over_pca=round(medians["gpdm_prior"] / medians["pca"], 2),
+             **({"body_frame_over_spline": round(medians["gpdm_body_frame"] / medians["spline"], 2),
+                 "body_frame_over_pca": round(medians["gpdm_body_frame"] / medians["pca"], 2)}
+                if "gpdm_body_frame" in medians else {}),
              targets={"prior_over_spline": 0.5, "prior_over_pca": 0.8})
 
 

@@ -23,6 +23,20 @@ the three frames before it, the same set for every method. Caveat: the held-out 
 skeleton and joint fit come from its own pipeline run (its lengths calibrated on the whole
 flight), for the tracker, PCA and the floor alike.
 
+Body-frame prior (``gpdm_body_frame``, :class:`torch_gpdm.tracking.BodyFramePrior`): a GPDM (q=3,
+second order, linear + RBF dynamics, B-GPDM balance) on the limb markers every training flight
+has, in the frame of the torso markers ``str``, ``lmb``, ``shdR``, with the frame's own motion
+between frames as six more channels; trained at the tested step from ``step // 8`` starting
+frames per flight, each flight's gaps filled in the body frame by PCA first. It predicts frame t
+from a causal 5-frame window ending at t-1 (latents by MAP under its dynamics), its predicted
+change added to frame t-1's own coordinates and motion. ``pca_ar2_body_frame`` is PCA + AR(2) on
+the same data in the same steps (a simple model in the same representation). These predict only
+the markers they model (torso + shared limbs), so every method is also scored on that set
+(``"markers": "body_frame"`` lines, with their own target line; the body-frame PCA joins the simple
+models there); the labelling test adds a history labeller on each body-frame predictor (given the
+same first three frames' labels as the constant-acceleration one, which it falls back to for the
+markers it does not model).
+
 Manifold floor: each frame's best fit by the tracker's own measurement model (the same
 ``fit_frames`` search on the frame's own markers): a prediction through the prior comes no closer
 (up to the search's local optima), so a floor above the target puts the target out of reach of
@@ -65,10 +79,20 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from capture.gapfill import pca_fill
 from kinematics import resolve_markers
+from torch_gpdm import GPDM, fit
 from torch_gpdm.app.marker_tracking import label_points, skeleton_markers
 from torch_gpdm.app.measurement import SkeletonMeasurement, track_markers
-from torch_gpdm.tracking import TrackerSettings, fit_frames, predict_from_fits
+from torch_gpdm.tracking import (
+    BodyFramePredictor,
+    BodyFramePrior,
+    TrackerSettings,
+    body_frame_channels,
+    body_frame_runs,
+    fit_frames,
+    predict_from_fits,
+)
 
 from _common import emit, require
 from _flights import CYNOPTERUS, Flight, joint_runs, load_flight, prior_channels, train_prior
@@ -76,6 +100,10 @@ from _flights import CYNOPTERUS, Flight, joint_runs, load_flight, prior_channels
 NAME = "tracking_prior"
 SIMPLE = ("random_walk", "constant_velocity", "constant_acceleration", "pca_ar2")
 GPDM_METHODS = ("gpdm_prior", "gpdm_prior_refit")
+#: the body-frame prior's torso markers (the bat layout's sternum, lumbar and right shoulder)
+TORSO = ("str", "lmb", "shdR")
+BODY_SIMPLE = SIMPLE + ("pca_ar2_body_frame",)
+BODY_GPDM = ("gpdm_body_frame",)
 
 
 def marker_baselines(markers: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -114,6 +142,99 @@ class PCAAR2:
         z1, z2 = (previous - self.mean) @ self.basis, (before - self.mean) @ self.basis
         z = torch.cat([z1, z2, torch.ones_like(z1[..., :1])], -1) @ self.coef
         return z @ self.basis.T + self.mean
+
+
+class BodyFramePCA(BodyFramePredictor):
+    """PCA + AR(2) on the limbs' body-frame coordinates, in the body-frame predictor's steps (the
+    same frame, torso and change-on-last-frame treatment as the GPDM's, so the two differ only in
+    the model of the limbs)."""
+
+    def __init__(self, runs: list[torch.Tensor], q: int, torso, limbs, *, motion: bool = False):
+        super().__init__(torso, limbs, motion=motion)
+        stacked = torch.cat(runs)
+        self.mean = stacked.mean(0)
+        _, _, v = torch.linalg.svd(stacked - self.mean, full_matrices=False)
+        self.basis = v[:q].T  # (3L, q)
+        inputs, targets = [], []
+        for run in runs:
+            z = (run - self.mean) @ self.basis
+            inputs.append(torch.cat([z[1:-1], z[:-2], torch.ones_like(z[2:, :1])], 1))
+            targets.append(z[2:])
+        self.coef = torch.linalg.lstsq(torch.cat(inputs), torch.cat(targets)).solution
+
+    def components(self, coordinates: torch.Tensor) -> torch.Tensor:
+        """Least-squares components ``(R, q)`` of rows with missing (NaN) coordinates."""
+        seen = torch.isfinite(coordinates).to(coordinates.dtype)
+        centred = torch.nan_to_num(coordinates - self.mean)
+        gram = torch.einsum("rd,dq,dp->rqp", seen, self.basis, self.basis)
+        return torch.linalg.solve(gram + 1e-9 * torch.eye(gram.shape[-1]), (centred * seen) @ self.basis)
+
+    def step(self, data, rows):
+        z1, z2 = self.components(data[rows - 1]), self.components(data[rows - 2])
+        stepped = torch.cat([z1, z2, torch.ones_like(z1[:, :1])], 1) @ self.coef
+        return stepped @ self.basis.T + self.mean, z1 @ self.basis.T + self.mean
+
+
+def body_frame_names(flights: list[Flight]) -> list[str] | None:
+    """The limb markers every flight has on its skeleton (the body-frame prior's columns), or
+    None when a flight lacks a torso marker."""
+    shared = None
+    for flight in flights:
+        used, _ = resolve_markers(flight.tree, flight.markers.names)
+        shared = [n for n in used if n in shared] if shared is not None else list(used)
+    if shared is None or any(t not in shared for t in TORSO):
+        return None
+    return [n for n in shared if n not in TORSO]
+
+
+def body_frame_training(flights: list[Flight], limbs: list[str], step: int, *, motion: bool) -> list[torch.Tensor]:
+    """Body-frame runs of the flights at every ``step``-th frame, from ``step // 8`` evenly spaced
+    starting frames (about as many frames at every rate), each flight's gaps first filled in the
+    body frame by PCA (Gløersen & Federolf 2016, ``capture.gapfill.pca_fill``): a run needs every
+    limb marker, and one missing tip would cut it."""
+    runs = []
+    for flight in flights:
+        markers = torch.as_tensor(flight.markers.select(list(TORSO) + limbs).points)
+        runs += body_frame_runs(markers, [0, 1, 2], list(range(3, 3 + len(limbs))), step, offsets=max(1, step // 8),
+                                fill=pca_fill, motion=motion)
+    return runs
+
+
+def train_body_frame_prior(runs: list[torch.Tensor], limbs: list[str], *, motion: bool, latent_dim: int,
+                           balance: float, rounds: int, kernel: str = "linear+rbf") -> GPDM:
+    """A GPDM (second order, linear + RBF dynamics) on body-frame limb coordinates."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = GPDM(runs, latent_dim=latent_dim, order=2, kernel=kernel,
+                     channels=body_frame_channels(limbs, motion=motion))
+        return fit(model, balance=balance, rounds=rounds, iterations=10).model
+
+
+def body_frame_predictors(training: list[Flight], flight: Flight, step: int, args) -> dict | None:
+    """The body-frame GPDM and PCA + AR(2) on the training flights at every ``step``-th frame
+    (``None`` when a flight lacks a torso marker): both with the frame's motion as channels, the
+    GPDM second order with linear + RBF dynamics and B-GPDM's balance (``--body-balance``)."""
+    if args.no_body_frame or body_frame_names(training + [flight]) is None:
+        return None
+    limbs = body_frame_names(training)
+    runs = body_frame_training(training, limbs, step, motion=True)
+    model = train_body_frame_prior(runs, limbs, motion=True, latent_dim=args.latent_dim, balance=args.body_balance,
+                                   rounds=args.rounds)
+    indices = ([0, 1, 2], range(3, 3 + len(limbs)))
+    return {"gpdm_body_frame": BodyFramePrior(model, *indices),
+            "pca_ar2_body_frame": BodyFramePCA(runs, args.latent_dim, *indices, motion=True), "limbs": limbs}
+
+
+def body_frame_prediction(predictor: BodyFramePredictor, markers: torch.Tensor, used: list[str],
+                          limbs: list[str], *, fill: bool = False) -> torch.Tensor:
+    """``predictor``'s one-step markers ``(T, M, 3)`` for the flight's ``used`` markers (NaN for
+    those it does not model); ``fill``: its offline filling of the markers' gaps instead."""
+    absent = [n for n in limbs if n not in used]
+    padded = torch.cat([markers, torch.full_like(markers[:, :1], float("nan")).expand(-1, len(absent), -1)], 1)
+    names = used + absent
+    predictor.torso = [names.index(n) for n in TORSO]
+    predictor.limbs = [names.index(n) for n in limbs]
+    return (predictor.fill(padded) if fill else predictor.predict(padded))[:, :len(used)]
 
 
 def pca_prediction(pca: PCAAR2, flight: Flight, channels: list[str], step: int, points: list[str]) -> torch.Tensor:
@@ -156,10 +277,14 @@ def label_scores(marker_of_point: np.ndarray, order: np.ndarray, visible: np.nda
             "visible": int(visible.sum())}
 
 
-def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacing: float) -> np.ndarray:
+def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacing: float,
+                                   predictor=None) -> np.ndarray:
     """Label ``points (T, K, 3)`` frame by frame: the first three frames from the truth, then each
     frame's points one-to-one (Hungarian) to the markers' predictions from their own labelled
-    history, pairs beyond ``spacing`` left unlabelled. ``(T, K)`` marker of each point (-1: none)."""
+    history, pairs beyond ``spacing`` left unlabelled. ``(T, K)`` marker of each point (-1: none).
+    ``predictor``: ``placed (t, K, 3) -> (K, 3)`` frame t's markers from the labelled history
+    (NaN where it has none); default and fallback: constant acceleration, else velocity, else
+    the last place."""
     frames, count, _ = points.shape
     placed = np.full((frames, count, 3), np.nan)  # marker -> its labelled point, per frame
     out = np.full((frames, count), -1)
@@ -170,6 +295,9 @@ def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacin
         y1, y2, y3 = placed[t - 1], placed[t - 2], placed[t - 3]
         prediction = np.where(np.isfinite(y3).all(-1, keepdims=True), 3 * y1 - 3 * y2 + y3,
                               np.where(np.isfinite(y2).all(-1, keepdims=True), 2 * y1 - y2, y1))
+        if predictor is not None:
+            model = predictor(placed[:t])
+            prediction = np.where(np.isfinite(model).all(-1, keepdims=True), model, prediction)
         # a marker lost for a frame is predicted from its last place
         last = np.full((count, 3), np.nan)
         for back in range(t - 1, -1, -1):
@@ -190,8 +318,22 @@ def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacin
     return out
 
 
-def labelling(model, flight: Flight, step: int, generator: torch.Generator) -> dict[str, dict]:
-    """The two labellers on the flight's skeleton markers at every ``step``-th frame, shuffled."""
+def body_frame_labeller(predictor: BodyFramePredictor, names: list[str], limbs: list[str]):
+    """The labeller's ``predictor``: frame t's markers from the labelled frames t-1 and t-2 by the
+    body-frame predictor (NaN for the markers it does not model)."""
+
+    def predict(placed: np.ndarray) -> np.ndarray:
+        history = torch.as_tensor(placed[-2:])
+        window = torch.cat([history, torch.full_like(history[:1], float("nan"))])
+        return body_frame_prediction(predictor, window, names, limbs)[2].numpy()
+
+    return predict
+
+
+def labelling(model, flight: Flight, step: int, generator: torch.Generator,
+              body: dict | None = None) -> dict[str, dict]:
+    """The labellers on the flight's skeleton markers at every ``step``-th frame, shuffled (with
+    ``body``, also each body-frame predictor's history labeller)."""
     skeleton_points, names = skeleton_markers(flight.tree)
     have = [k for k, n in enumerate(names) if n in flight.markers.names]
     names, skeleton_points = [names[k] for k in have], [skeleton_points[k] for k in have]
@@ -220,17 +362,26 @@ def labelling(model, flight: Flight, step: int, generator: torch.Generator) -> d
     constant = constant_acceleration_labeller(points.numpy(), order, spacing)
     ungated = constant_acceleration_labeller(points.numpy(), order, math.inf)
     scored = visible.copy()
-    scored[:3] = False  # the constant-acceleration labeller was given these
-    return {"gpdm_prior": {**label_scores(gpdm, order, scored), "seconds": round(gpdm_seconds, 1)},
-            "constant_acceleration_hungarian": {**label_scores(constant, order, scored),
-                                                "gate_cm": round(spacing, 2)},
-            "constant_acceleration_hungarian_ungated": label_scores(ungated, order, scored)}
+    scored[:3] = False  # the history labellers were given these
+    out = {"gpdm_prior": {**label_scores(gpdm, order, scored), "seconds": round(gpdm_seconds, 1)},
+           "constant_acceleration_hungarian": {**label_scores(constant, order, scored), "gate_cm": round(spacing, 2)},
+           "constant_acceleration_hungarian_ungated": label_scores(ungated, order, scored)}
+    if body is not None:
+        for method, predictor in body.items():
+            if method != "limbs":
+                began = time.perf_counter()
+                labels = constant_acceleration_labeller(points.numpy(), order, spacing,
+                                                        body_frame_labeller(predictor, names, body["limbs"]))
+                out[f"{method}_hungarian"] = {**label_scores(labels, order, scored),
+                                              "seconds": round(time.perf_counter() - began, 1)}
+    return out
 
 
 def one_step(model, flight: Flight, step: int, pca: PCAAR2, channels: list[str], marker_noise: float,
-             first_scored: int = 0) -> dict:
+             first_scored: int = 0, body: dict | None = None) -> tuple[dict, dict]:
     """Every method's one-step errors ``(n,)`` on the flight at every ``step``-th frame (scored from
-    full-rate frame ``first_scored`` on)."""
+    full-rate frame ``first_scored`` on): over every scored marker, and over the markers the
+    body-frame predictors (``body``: name -> predictor, with ``limbs``) cover."""
     used, points = resolve_markers(flight.tree, flight.markers.names)
     markers = torch.as_tensor(flight.markers.select(used).points[::step])
     settings = TrackerSettings(marker_noise=marker_noise, base_acceleration=marker_noise, rotation_acceleration=0.02,
@@ -250,11 +401,20 @@ def one_step(model, flight: Flight, step: int, pca: PCAAR2, channels: list[str],
                    "gpdm_prior_refit": predict_from_fits(fits, measurement, model.motion_prior()),
                    **marker_baselines(markers), "pca_ar2": pca_prediction(pca, flight, channels, step, points),
                    "manifold_floor": floor}
-    out = {}
+    covered = torch.zeros_like(scored)
+    if body is not None:
+        limbs = body.pop("limbs")
+        for method, predictor in body.items():
+            predictions[method] = body_frame_prediction(predictor, markers, list(used), limbs)
+        covered[:, [k for k, n in enumerate(used) if n in limbs or n in TORSO]] = True
+    out, shared = {}, {}
     for method, predicted in predictions.items():
         error = predicted if method == "manifold_floor" else (predicted - markers).norm(dim=-1)
-        out[method] = error[scored].numpy()
-    return out
+        if method not in BODY_SIMPLE[len(SIMPLE):] + BODY_GPDM:
+            out[method] = error[scored].numpy()
+        if body is not None:
+            shared[method] = error[scored & covered].numpy()
+    return out, shared
 
 
 def experiments(args) -> list[tuple[Path, list[Path]]]:
@@ -280,6 +440,9 @@ def main() -> None:
     parser.add_argument("--marker-noise", type=float, default=0.3, help="cm: measurement + model error")
     parser.add_argument("--adapt-wingbeats", type=float, default=0.0, help="train on the tested flight's first N "
                         "wingbeats too and score only the frames after them (0: off)")
+    parser.add_argument("--no-body-frame", action="store_true", help="skip the body-frame GPDM and PCA")
+    parser.add_argument("--body-balance", default="auto", type=lambda v: v if v == "auto" else float(v),
+                        help="the body-frame GPDM's balance (default: B-GPDM's D/q, 'auto')")
     parser.add_argument("--in-sample", action="store_true", help="train on the tested flight too (a yardstick: "
                         "what the predictors reach when the prior has seen the motion)")
     args = parser.parse_args()
@@ -296,6 +459,7 @@ def main() -> None:
         return cache[path]
 
     pooled: dict[tuple[int, str], list[np.ndarray]] = {}
+    pooled_shared: dict[tuple[int, str], list[np.ndarray]] = {}
     labels: dict[str, list[dict]] = {}
     steps = sorted(set(args.step) | ({args.label_step} if args.label_step else set()))
     for test, train in experiments(args):
@@ -309,14 +473,19 @@ def main() -> None:
             began = time.perf_counter()
             model = train_prior(training, step, latent_dim=args.latent_dim, balance=args.balance, rounds=args.rounds)
             pca = PCAAR2([r for f in training for r in joint_runs(f, channels, step)], args.latent_dim)
+            body = body_frame_predictors(training, flight, step, args)
             trained = time.perf_counter() - began
             if step in args.step:
-                for method, values in one_step(model, flight, step, pca, channels, args.marker_noise,
-                                               first_scored).items():
+                errors, shared = one_step(model, flight, step, pca, channels, args.marker_noise, first_scored,
+                                          dict(body) if body else None)
+                for method, values in errors.items():
                     pooled.setdefault((step, method), []).append(values)
                     emit(NAME, flight=flight.name, step=step, method=method, **summary(values))
+                for method, values in shared.items():
+                    pooled_shared.setdefault((step, method), []).append(values)
+                    emit(NAME, markers="body_frame", flight=flight.name, step=step, method=method, **summary(values))
             if step == args.label_step:
-                for labeller, scores in labelling(model, flight, step, torch.Generator().manual_seed(0)).items():
+                for labeller, scores in labelling(model, flight, step, torch.Generator().manual_seed(0), body).items():
                     labels.setdefault(labeller, []).append(scores)
                     emit(NAME, stage="labelling", flight=flight.name, step=step, labeller=labeller, **scores)
             emit(NAME, stage="flight", flight=flight.name, step=step, trained_on=[f.name for f in training],
@@ -337,13 +506,28 @@ def main() -> None:
              met=bool(min(ratios.values()) <= limit),
              floor_ratio=round(medians["manifold_floor"] / medians[against], 3),
              best_simple=best)
+        shared = {m: summary(np.concatenate(p)) for (s, m), p in pooled_shared.items() if s == step}
+        if shared:
+            for method, stats in shared.items():
+                emit(NAME, stage="summary", markers="body_frame", step=step, method=method, **stats)
+            medians = {m: stats["median_cm"] for m, stats in shared.items()}
+            # against the issue's simple models, and with the body-frame PCA among them (stricter)
+            for simple in (SIMPLE, BODY_SIMPLE):
+                best = min(simple, key=medians.__getitem__)
+                against, limit = ("constant_acceleration", 1.0) if step <= 8 else (best, 0.7)
+                ratios = {m: round(medians[m] / medians[against], 3) for m in GPDM_METHODS + BODY_GPDM}
+                emit(NAME, stage="target", markers="body_frame", step=step, simple_models=list(simple),
+                     gpdm_over=against, ratio=ratios, target=limit, met=bool(min(ratios.values()) <= limit),
+                     best_simple=best)
     if labels:
         totals = {k: {m: float(np.average([v[m] for v in values], weights=[v["visible"] for v in values]))
                       for m in ("wrong", "unlabelled")} for k, values in labels.items()}
-        gpdm, constant = totals["gpdm_prior"], totals["constant_acceleration_hungarian"]
+        constant = totals["constant_acceleration_hungarian"]
+        met = {k: bool(v["wrong"] <= 0.5 * constant["wrong"] and v["unlabelled"] <= constant["unlabelled"])
+               for k, v in totals.items() if k.startswith("gpdm")}
         emit(NAME, stage="labelling_target", step=args.label_step, **{k: {m: round(x, 4) for m, x in v.items()}
                                                                       for k, v in totals.items()},
-             met=bool(gpdm["wrong"] <= 0.5 * constant["wrong"] and gpdm["unlabelled"] <= constant["unlabelled"]))
+             met=met)
     emit(NAME, stage="done", seconds=round(time.perf_counter() - started, 1), contended=True)
 
 
