@@ -54,6 +54,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="keep the pipeline runs here (default: a temporary folder)")
     parser.add_argument("--tips", action="store_true", help="hide the three wingtips together, not t3R alone")
     parser.add_argument("--rounds", type=int, default=50, help="training rounds of each prior")
+    parser.add_argument("--no-joint-prior", action="store_true", help="skip the joint-angle prior (its tracking is "
+                        "the slow part)")
     args = parser.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="bench_gaps_"))
     flights = {trial: load_flight(require(DATA / f"BatData_Riskin_Cynopterus_{trial}.csv"), root, frame_rate=1000.0,
@@ -63,7 +65,7 @@ def main() -> None:
     for trial, flight in flights.items():
         started = time.perf_counter()
         others = [f for t, f in flights.items() if t != trial]
-        prior = train_prior(others, EVERY, rounds=args.rounds)
+        prior = None if args.no_joint_prior else train_prior(others, EVERY, rounds=args.rounds)
         limbs = body_frame_names(others)
         body = None
         if limbs is not None and body_frame_names(others + [flight]) is not None:
@@ -84,11 +86,13 @@ def main() -> None:
                         if m in columns or np.isfinite(gappy[:, m]).all(-1).mean() >= 0.9]
             pca = gappy.copy()
             pca[:, frequent] = pca_fill(gappy[:, frequent])
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                tracked = track_marker_trajectories(MarkerTrajectories(truth.names, gappy, truth.frames), prior, tree)
-            fills = {"gpdm_prior": tracked.points, "linear": interpolate_gaps(gappy, method="linear"),
+            fills = {"linear": interpolate_gaps(gappy, method="linear"),
                      "spline": interpolate_gaps(gappy, method="spline"), "pca": pca}
+            if prior is not None:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    trajectories = MarkerTrajectories(truth.names, gappy, truth.frames)
+                    fills["gpdm_prior"] = track_marker_trajectories(trajectories, prior, tree).points
             if body is not None:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
@@ -99,13 +103,15 @@ def main() -> None:
                 totals.setdefault((beats, method), []).extend(error.tolist())
                 emit(NAME, trial=trial, wingbeats=beats, gap_frames=length, hidden=hidden_names, method=method,
                      median_cm=round(float(np.median(error)), 3), values=int(error.size))
-        emit(NAME, trial=trial, seconds=round(time.perf_counter() - started, 1), prior_channels=len(prior.channels))
+        emit(NAME, trial=trial, seconds=round(time.perf_counter() - started, 1),
+             prior_channels=len(prior.channels) if prior is not None else None)
     for beats in (1, 2):
         medians = {m: float(np.median(v)) for (b, m), v in totals.items() if b == beats}
         emit(NAME, summary="held-out", wingbeats=beats, hidden=hidden_names,
              median_cm={m: round(v, 3) for m, v in medians.items()},
-             prior_over_spline=round(medians["gpdm_prior"] / medians["spline"], 2),
-             prior_over_pca=round(medians["gpdm_prior"] / medians["pca"], 2),
+             **({"prior_over_spline": round(medians["gpdm_prior"] / medians["spline"], 2),
+                 "prior_over_pca": round(medians["gpdm_prior"] / medians["pca"], 2)}
+                if "gpdm_prior" in medians else {}),
              **({"body_frame_over_spline": round(medians["gpdm_body_frame"] / medians["spline"], 2),
                  "body_frame_over_pca": round(medians["gpdm_body_frame"] / medians["pca"], 2)}
                 if "gpdm_body_frame" in medians else {}),

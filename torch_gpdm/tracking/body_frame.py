@@ -27,8 +27,8 @@ constant-velocity body frame cannot follow that at low frame rates.
    without, constant velocity (the rotation increment repeated, the origin linear). The torso
    markers move rigidly with it.
 
-:meth:`BodyFramePrior.fill` is the offline counterpart: a whole recording's gaps filled by a
-smoother under the same model.
+:meth:`BodyFramePrior.fill` is the offline counterpart: a whole recording's gaps filled from each
+frame's other markers through the same model.
 """
 
 from __future__ import annotations
@@ -282,38 +282,38 @@ class BodyFramePrior(BodyFramePredictor):
         """The missing limb markers of a whole recording ``(T, M, 3)`` filled offline (a copy;
         markers it does not model, and frames without a body frame, stay as they are).
 
-        A smoother: the latents of every run of framed frames are fitted jointly under the
-        GPDM's dynamics (:func:`~torch_gpdm.reconstruct.reconstruct_missing`), so a gap is bridged
-        from both sides; the model's coordinates there are then shifted by the recording's own
-        offset from the model (its residual on the frames that see the marker, interpolated
-        linearly across the gap), which carries the flight's own marker placement into the gap.
+        Each frame's latent is fitted to what that frame shows (its other limb markers and the
+        frame's motion), and the GPDM's map gives the hidden markers there; the model's coordinates
+        are then shifted by the recording's own offset from the model (its residual on the frames
+        that see the marker, interpolated linearly across the gap), which carries the flight's own
+        marker placement into the gap. The frames are fitted on their own, not under the dynamics:
+        over a whole unseen flight the learned dynamics pull the latents off what the markers show
+        (measured on Cynopterus 02 at ~120 fps, a wingtip hidden for a wingbeat: 0.6 cm median
+        model error in the gap frame by frame, 1.2-3.7 cm under the dynamics).
         """
         markers = torch.as_tensor(markers, dtype=self.model.X.dtype, device=self.model.X.device)
         data, rotation, origin = body_frame_data(markers, self.torso, self.limbs, motion=self.motion)
         count = 3 * len(self.limbs)
         out = markers.clone()
-        framed = (torch.isfinite(rotation).all(-1).all(-1) & torch.isfinite(data).any(1)).to(torch.int8)
-        edges = torch.diff(torch.cat([framed.new_zeros(1), framed, framed.new_zeros(1)])).nonzero().flatten().tolist()
-        for first, end in zip(edges[::2], edges[1::2]):
-            block = data[first:end]
-            if end - first <= self.model.spec.order:
-                continue  # too short for the dynamics to bridge anything
-            mean = reconstruct_missing(self.model, block, dynamics=True).mean[:, :count]
-            coordinates = block[:, :count]
-            residual = _interpolate_over_gaps(coordinates - mean)
-            filled = torch.where(torch.isfinite(coordinates), coordinates, mean + residual)
-            local = filled.reshape(end - first, len(self.limbs), 3)
-            world = local @ rotation[first:end].transpose(-1, -2) + origin[first:end, None]
-            limbs = out[first:end, self.limbs]
-            out[first:end, self.limbs] = torch.where(torch.isfinite(limbs), limbs, world)
+        rows = (torch.isfinite(rotation).all(-1).all(-1) & torch.isfinite(data).any(1)).nonzero().flatten()
+        if len(rows) == 0:
+            return out
+        mean = self.observe(self.latents(data[rows]), with_variance=False)[0][:, :count]
+        coordinates = data[rows, :count]
+        residual = _interpolate_over_gaps(coordinates - mean, rows)
+        filled = torch.where(torch.isfinite(coordinates), coordinates, mean + residual)
+        world = filled.reshape(len(rows), len(self.limbs), 3) @ rotation[rows].transpose(-1, -2) + origin[rows, None]
+        limbs = out[rows[:, None], torch.tensor(self.limbs, device=out.device)[None]]
+        out[rows[:, None], torch.tensor(self.limbs, device=out.device)[None]] = torch.where(torch.isfinite(limbs),
+                                                                                           limbs, world)
         return out
 
 
-def _interpolate_over_gaps(values: torch.Tensor) -> torch.Tensor:
-    """``values (T, D)`` with each column's NaN runs filled linearly between its nearest finite
-    neighbours (held flat past the ends; zero for a column with none)."""
+def _interpolate_over_gaps(values: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+    """``values (T, D)`` at ``frames (T,)`` with each column's NaN entries filled linearly in time
+    between its nearest finite neighbours (held flat past the ends; zero for a column with none)."""
     out = torch.zeros_like(values)
-    frames = torch.arange(values.shape[0], dtype=values.dtype, device=values.device)
+    frames = frames.to(values.dtype)
     for column in range(values.shape[1]):
         known = torch.isfinite(values[:, column])
         if bool(known.any()):
