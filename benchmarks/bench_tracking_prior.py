@@ -119,23 +119,28 @@ def wrap_near(angles: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
     return angles + 2 * math.pi * torch.round((reference - angles) / (2 * math.pi))
 
 
+def fit_pca_ar2(runs: list[torch.Tensor], q: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """PCA of the runs ``(T_i, D)`` and a least-squares AR(2) in its ``q`` components: ``(mean (D,),
+    basis (D, q), coef (2q + 1, q))``, ``z_t = [z_{t-1}, z_{t-2}, 1] @ coef``."""
+    stacked = torch.cat(runs)
+    mean = stacked.mean(0)
+    _, _, v = torch.linalg.svd(stacked - mean, full_matrices=False)
+    basis = v[:q].T
+    inputs, targets = [], []
+    for run in runs:
+        z = (run - mean) @ basis
+        inputs.append(torch.cat([z[1:-1], z[:-2], torch.ones_like(z[2:, :1])], 1))
+        targets.append(z[2:])
+    return mean, basis, torch.linalg.lstsq(torch.cat(inputs), torch.cat(targets)).solution
+
+
 class PCAAR2:
     """PCA (q components) of joint angles with a least-squares AR(2) model in the components."""
 
     def __init__(self, runs: list[torch.Tensor], q: int):
         stacked = torch.cat(runs)
         self.reference = torch.atan2(stacked.sin().mean(0), stacked.cos().mean(0))
-        runs = [wrap_near(r, self.reference) for r in runs]
-        stacked = torch.cat(runs)
-        self.mean = stacked.mean(0)
-        _, _, v = torch.linalg.svd(stacked - self.mean, full_matrices=False)
-        self.basis = v[:q].T  # (D, q)
-        inputs, targets = [], []
-        for run in runs:
-            z = (run - self.mean) @ self.basis
-            inputs.append(torch.cat([z[1:-1], z[:-2], torch.ones_like(z[2:, :1])], 1))
-            targets.append(z[2:])
-        self.coef = torch.linalg.lstsq(torch.cat(inputs), torch.cat(targets)).solution
+        self.mean, self.basis, self.coef = fit_pca_ar2([wrap_near(r, self.reference) for r in runs], q)
 
     def predict(self, previous: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
         previous, before = wrap_near(previous, self.reference), wrap_near(before, self.reference)
@@ -151,16 +156,7 @@ class BodyFramePCA(BodyFramePredictor):
 
     def __init__(self, runs: list[torch.Tensor], q: int, torso, limbs, *, motion: bool = False):
         super().__init__(torso, limbs, motion=motion)
-        stacked = torch.cat(runs)
-        self.mean = stacked.mean(0)
-        _, _, v = torch.linalg.svd(stacked - self.mean, full_matrices=False)
-        self.basis = v[:q].T  # (3L, q)
-        inputs, targets = [], []
-        for run in runs:
-            z = (run - self.mean) @ self.basis
-            inputs.append(torch.cat([z[1:-1], z[:-2], torch.ones_like(z[2:, :1])], 1))
-            targets.append(z[2:])
-        self.coef = torch.linalg.lstsq(torch.cat(inputs), torch.cat(targets)).solution
+        self.mean, self.basis, self.coef = fit_pca_ar2(runs, q)
 
     def components(self, coordinates: torch.Tensor) -> torch.Tensor:
         """Least-squares components ``(R, q)`` of rows with missing (NaN) coordinates."""
