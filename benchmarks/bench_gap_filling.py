@@ -1,5 +1,5 @@
 """Long marker gaps on held-out real flights: the GPDM prior (``torch-gpdm track``'s filling) and
-the body-frame GPDM's smoother against linear and spline interpolation and PCA gap filling
+the body-frame GPDM's offline filling against linear and spline interpolation and PCA gap filling
 (Gløersen & Federolf 2016).
 
 Leave-one-out over Cynopterus 01-06 (``--trials``): each trial runs through the pipeline
@@ -13,8 +13,8 @@ before the gap and the other markers during it), interpolation from both sides o
 from the trial's own marker inter-correlations; ``gpdm_body_frame``: the body-frame GPDM of
 ``bench_tracking_prior.py`` (the other trials' shared limb markers in the torso's frame, with the
 frame's motion) filling the whole trial offline
-(:meth:`torch_gpdm.tracking.BodyFramePrior.fill`: the latents fitted under the dynamics over the
-trial, the model's coordinates shifted by the trial's own residual interpolated across the gap).
+(:meth:`torch_gpdm.tracking.BodyFramePrior.fill`: each frame's latent fitted to its other markers,
+the model's coordinates shifted by the trial's own residual interpolated across the gap).
 Scored: the median Euclidean error (cm) over the
 hidden values that the data has. Caveat: the held-out trial's skeleton is calibrated on that
 whole trial (by its own pipeline run), for the prior alone.
@@ -36,11 +36,10 @@ import torch
 from capture.files import MarkerTrajectories
 from capture.gapfill import interpolate_gaps, pca_fill
 from torch_gpdm.app.marker_tracking import track_marker_trajectories
-from torch_gpdm.tracking import BodyFramePrior
 
 from _common import SHARED_DATA, emit, require
 from _flights import load_flight, train_prior
-from bench_tracking_prior import body_frame_names, body_frame_prediction, body_frame_training, train_body_frame_prior
+from bench_tracking_prior import body_frame_predictors
 
 NAME = "gap_filling"
 DATA = SHARED_DATA / "bat_brown_aeml_kinematics"
@@ -66,12 +65,7 @@ def main() -> None:
         started = time.perf_counter()
         others = [f for t, f in flights.items() if t != trial]
         prior = None if args.no_joint_prior else train_prior(others, EVERY, rounds=args.rounds)
-        limbs = body_frame_names(others)
-        body = None
-        if limbs is not None and body_frame_names(others + [flight]) is not None:
-            body = BodyFramePrior(train_body_frame_prior(body_frame_training(others, limbs, EVERY, motion=True), limbs,
-                                                         motion=True, latent_dim=3, balance="auto",
-                                                         rounds=args.rounds), [0, 1, 2], range(3, 3 + len(limbs)))
+        body = body_frame_predictors(others, flight, EVERY, rounds=args.rounds)
         tree, wingbeat = flight.tree, flight.wingbeat_frames / EVERY
         truth = flight.markers.rows(None, None, EVERY)
         columns = [truth.names.index(n) for n in hidden_names]
@@ -96,8 +90,8 @@ def main() -> None:
             if body is not None:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    fills["gpdm_body_frame"] = body_frame_prediction(body, torch.as_tensor(gappy), list(truth.names),
-                                                                     limbs, fill=True).numpy()
+                    fills["gpdm_body_frame"] = body.predict("gpdm_body_frame", torch.as_tensor(gappy),
+                                                            list(truth.names), fill=True).numpy()
             for method, filled in fills.items():
                 error = np.linalg.norm(filled[gap][:, columns] - truth.points[gap][:, columns], axis=-1)[scored]
                 totals.setdefault((beats, method), []).extend(error.tolist())

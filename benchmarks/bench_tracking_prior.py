@@ -206,31 +206,42 @@ def train_body_frame_prior(runs: list[torch.Tensor], limbs: list[str], *, motion
         return fit(model, balance=balance, rounds=rounds, iterations=10).model
 
 
-def body_frame_predictors(training: list[Flight], flight: Flight, step: int, args) -> dict | None:
+@dataclasses.dataclass
+class BodyFrameMethods:
+    """The body-frame predictors by method name, all on the markers ``TORSO + limbs`` in that
+    order (torso indices 0-2, limbs from 3)."""
+
+    predictors: dict[str, BodyFramePredictor]
+    limbs: list[str]
+
+    def predict(self, method: str, markers: torch.Tensor, names: list[str], *, fill: bool = False) -> torch.Tensor:
+        """``method``'s one-step markers ``(T, M, 3)`` for a flight's markers named ``names``
+        (NaN for those it does not model); ``fill``: its offline filling of their gaps instead."""
+        layout = list(TORSO) + self.limbs
+        ours = torch.full((markers.shape[0], len(layout), 3), float("nan"), dtype=markers.dtype)
+        present = [(k, names.index(n)) for k, n in enumerate(layout) if n in names]
+        columns, theirs = [k for k, _ in present], [m for _, m in present]
+        ours[:, columns] = markers[:, theirs]
+        predictor = self.predictors[method]
+        result = predictor.fill(ours) if fill else predictor.predict(ours)
+        out = markers.clone() if fill else torch.full_like(markers, float("nan"))
+        out[:, theirs] = result[:, columns]
+        return out
+
+
+def body_frame_predictors(training: list[Flight], flight: Flight, step: int, *, latent_dim: int = 3,
+                          balance="auto", rounds: int = 50) -> BodyFrameMethods | None:
     """The body-frame GPDM and PCA + AR(2) on the training flights at every ``step``-th frame
     (``None`` when a flight lacks a torso marker): both with the frame's motion as channels, the
-    GPDM second order with linear + RBF dynamics and B-GPDM's balance (``--body-balance``)."""
-    if args.no_body_frame or body_frame_names(training + [flight]) is None:
+    GPDM second order with linear + RBF dynamics and (default) B-GPDM's balance."""
+    if body_frame_names(training + [flight]) is None:
         return None
     limbs = body_frame_names(training)
     runs = body_frame_training(training, limbs, step, motion=True)
-    model = train_body_frame_prior(runs, limbs, motion=True, latent_dim=args.latent_dim, balance=args.body_balance,
-                                   rounds=args.rounds)
+    model = train_body_frame_prior(runs, limbs, motion=True, latent_dim=latent_dim, balance=balance, rounds=rounds)
     indices = ([0, 1, 2], range(3, 3 + len(limbs)))
-    return {"gpdm_body_frame": BodyFramePrior(model, *indices),
-            "pca_ar2_body_frame": BodyFramePCA(runs, args.latent_dim, *indices, motion=True), "limbs": limbs}
-
-
-def body_frame_prediction(predictor: BodyFramePredictor, markers: torch.Tensor, used: list[str],
-                          limbs: list[str], *, fill: bool = False) -> torch.Tensor:
-    """``predictor``'s one-step markers ``(T, M, 3)`` for the flight's ``used`` markers (NaN for
-    those it does not model); ``fill``: its offline filling of the markers' gaps instead."""
-    absent = [n for n in limbs if n not in used]
-    padded = torch.cat([markers, torch.full_like(markers[:, :1], float("nan")).expand(-1, len(absent), -1)], 1)
-    names = used + absent
-    predictor.torso = [names.index(n) for n in TORSO]
-    predictor.limbs = [names.index(n) for n in limbs]
-    return (predictor.fill(padded) if fill else predictor.predict(padded))[:, :len(used)]
+    return BodyFrameMethods({"gpdm_body_frame": BodyFramePrior(model, *indices),
+                             "pca_ar2_body_frame": BodyFramePCA(runs, latent_dim, *indices, motion=True)}, limbs)
 
 
 def pca_prediction(pca: PCAAR2, flight: Flight, channels: list[str], step: int, points: list[str]) -> torch.Tensor:
@@ -314,20 +325,20 @@ def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacin
     return out
 
 
-def body_frame_labeller(predictor: BodyFramePredictor, names: list[str], limbs: list[str]):
+def body_frame_labeller(body: BodyFrameMethods, method: str, names: list[str]):
     """The labeller's ``predictor``: frame t's markers from the labelled frames t-1 and t-2 by the
-    body-frame predictor (NaN for the markers it does not model)."""
+    body-frame ``method`` (NaN for the markers it does not model)."""
 
     def predict(placed: np.ndarray) -> np.ndarray:
         history = torch.as_tensor(placed[-2:])
         window = torch.cat([history, torch.full_like(history[:1], float("nan"))])
-        return body_frame_prediction(predictor, window, names, limbs)[2].numpy()
+        return body.predict(method, window, names)[2].numpy()
 
     return predict
 
 
 def labelling(model, flight: Flight, step: int, generator: torch.Generator,
-              body: dict | None = None) -> dict[str, dict]:
+              body: BodyFrameMethods | None = None) -> dict[str, dict]:
     """The labellers on the flight's skeleton markers at every ``step``-th frame, shuffled (with
     ``body``, also each body-frame predictor's history labeller)."""
     skeleton_points, names = skeleton_markers(flight.tree)
@@ -362,22 +373,20 @@ def labelling(model, flight: Flight, step: int, generator: torch.Generator,
     out = {"gpdm_prior": {**label_scores(gpdm, order, scored), "seconds": round(gpdm_seconds, 1)},
            "constant_acceleration_hungarian": {**label_scores(constant, order, scored), "gate_cm": round(spacing, 2)},
            "constant_acceleration_hungarian_ungated": label_scores(ungated, order, scored)}
-    if body is not None:
-        for method, predictor in body.items():
-            if method != "limbs":
-                began = time.perf_counter()
-                labels = constant_acceleration_labeller(points.numpy(), order, spacing,
-                                                        body_frame_labeller(predictor, names, body["limbs"]))
-                out[f"{method}_hungarian"] = {**label_scores(labels, order, scored),
-                                              "seconds": round(time.perf_counter() - began, 1)}
+    for method in body.predictors if body is not None else ():
+        began = time.perf_counter()
+        predictor = body_frame_labeller(body, method, names)
+        labels = constant_acceleration_labeller(points.numpy(), order, spacing, predictor)
+        out[f"{method}_hungarian"] = {**label_scores(labels, order, scored),
+                                      "seconds": round(time.perf_counter() - began, 1)}
     return out
 
 
 def one_step(model, flight: Flight, step: int, pca: PCAAR2, channels: list[str], marker_noise: float,
-             first_scored: int = 0, body: dict | None = None) -> tuple[dict, dict]:
+             first_scored: int = 0, body: BodyFrameMethods | None = None) -> tuple[dict, dict]:
     """Every method's one-step errors ``(n,)`` on the flight at every ``step``-th frame (scored from
     full-rate frame ``first_scored`` on): over every scored marker, and over the markers the
-    body-frame predictors (``body``: name -> predictor, with ``limbs``) cover."""
+    body-frame predictors (``body``) cover."""
     used, points = resolve_markers(flight.tree, flight.markers.names)
     markers = torch.as_tensor(flight.markers.select(used).points[::step])
     settings = TrackerSettings(marker_noise=marker_noise, base_acceleration=marker_noise, rotation_acceleration=0.02,
@@ -399,10 +408,9 @@ def one_step(model, flight: Flight, step: int, pca: PCAAR2, channels: list[str],
                    "manifold_floor": floor}
     covered = torch.zeros_like(scored)
     if body is not None:
-        limbs = body.pop("limbs")
-        for method, predictor in body.items():
-            predictions[method] = body_frame_prediction(predictor, markers, list(used), limbs)
-        covered[:, [k for k, n in enumerate(used) if n in limbs or n in TORSO]] = True
+        for method in body.predictors:
+            predictions[method] = body.predict(method, markers, list(used))
+        covered[:, [k for k, n in enumerate(used) if n in body.limbs or n in TORSO]] = True
     out, shared = {}, {}
     for method, predicted in predictions.items():
         error = predicted if method == "manifold_floor" else (predicted - markers).norm(dim=-1)
@@ -411,6 +419,19 @@ def one_step(model, flight: Flight, step: int, pca: PCAAR2, channels: list[str],
         if body is not None:
             shared[method] = error[scored & covered].numpy()
     return out, shared
+
+
+def balance_value(text: str):
+    """``--body-balance``: ``auto`` or a positive number."""
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be 'auto' or a positive number, got {text!r}")
+    return value
 
 
 def experiments(args) -> list[tuple[Path, list[Path]]]:
@@ -437,7 +458,7 @@ def main() -> None:
     parser.add_argument("--adapt-wingbeats", type=float, default=0.0, help="train on the tested flight's first N "
                         "wingbeats too and score only the frames after them (0: off)")
     parser.add_argument("--no-body-frame", action="store_true", help="skip the body-frame GPDM and PCA")
-    parser.add_argument("--body-balance", default="auto", type=lambda v: v if v == "auto" else float(v),
+    parser.add_argument("--body-balance", default="auto", type=balance_value,
                         help="the body-frame GPDM's balance (default: B-GPDM's D/q, 'auto')")
     parser.add_argument("--in-sample", action="store_true", help="train on the tested flight too (a yardstick: "
                         "what the predictors reach when the prior has seen the motion)")
@@ -469,11 +490,12 @@ def main() -> None:
             began = time.perf_counter()
             model = train_prior(training, step, latent_dim=args.latent_dim, balance=args.balance, rounds=args.rounds)
             pca = PCAAR2([r for f in training for r in joint_runs(f, channels, step)], args.latent_dim)
-            body = body_frame_predictors(training, flight, step, args)
+            body = None if args.no_body_frame else body_frame_predictors(
+                training, flight, step, latent_dim=args.latent_dim, balance=args.body_balance, rounds=args.rounds)
             trained = time.perf_counter() - began
             if step in args.step:
                 errors, shared = one_step(model, flight, step, pca, channels, args.marker_noise, first_scored,
-                                          dict(body) if body else None)
+                                          body)
                 for method, values in errors.items():
                     pooled.setdefault((step, method), []).append(values)
                     emit(NAME, flight=flight.name, step=step, method=method, **summary(values))

@@ -219,7 +219,7 @@ class BodyFramePredictor:
 
 
 class BodyFramePrior(BodyFramePredictor):
-    """:class:`BodyFramePredictor` with a GPDM (module docstring, step 2).
+    """:class:`BodyFramePredictor` with a GPDM (module docstring, step 1).
 
     Args:
         model: a trained order-2 GPDM on :func:`body_frame_runs`: ``3L`` columns of the limbs'
@@ -261,7 +261,6 @@ class BodyFramePrior(BodyFramePredictor):
         data = torch.as_tensor(data, dtype=self.model.X.dtype, device=self.model.X.device)
         reach = max(self.window, 2)
         used = torch.unique(torch.cat([rows - k for k in range(1, reach + 1)]).clamp(min=0))
-        used = used[torch.isfinite(data[used]).any(1)]
         latents = torch.full((data.shape[0], self.model.latent_dim), torch.nan, dtype=data.dtype, device=data.device)
         latents[used] = self.latents(data[used])
         previous, before = latents[rows - 1], latents[rows - 2]
@@ -303,9 +302,8 @@ class BodyFramePrior(BodyFramePredictor):
         residual = _interpolate_over_gaps(coordinates - mean, rows)
         filled = torch.where(torch.isfinite(coordinates), coordinates, mean + residual)
         world = filled.reshape(len(rows), len(self.limbs), 3) @ rotation[rows].transpose(-1, -2) + origin[rows, None]
-        limbs = out[rows[:, None], torch.tensor(self.limbs, device=out.device)[None]]
-        out[rows[:, None], torch.tensor(self.limbs, device=out.device)[None]] = torch.where(torch.isfinite(limbs),
-                                                                                           limbs, world)
+        where = (rows[:, None], torch.tensor(self.limbs, device=out.device)[None])
+        out[where] = torch.where(torch.isfinite(out[where]), out[where], world)
         return out
 
 
