@@ -12,6 +12,8 @@ live in :mod:`torch_gpdm.app.measurement`.
   one-step predictor that follows real flights where the filters' updates do not);
 * :mod:`~torch_gpdm.tracking.body_frame`: a GPDM on the limbs' markers in the torso's frame,
   stepped one frame ahead (the prior that carries over to unseen flights);
+* :mod:`~torch_gpdm.tracking.body_labelling`: unlabelled points labelled with a body-frame
+  predictor (torso first, limbs in the frame it shows, a shape search to start and recover);
 * :mod:`~torch_gpdm.tracking.assignment`: labelling detections by the prediction;
 * :mod:`~torch_gpdm.tracking.labelling`: the first frame's labels from the prior's poses.
 """
@@ -28,6 +30,7 @@ from .body_frame import (
     body_frames,
     frame_motion,
 )
+from .body_labelling import BodyFrameLabels, label_body_frame
 from .filters import IteratedTracker, ParticleTracker, UnscentedTracker
 from .labelling import Located, locate_markers, start_rotations
 from .measurement import PosedMeasurement, fit_rigid, rotation_matrix, rotation_vector, weighted_rigid
@@ -39,6 +42,7 @@ __all__ = [
     "METHODS",
     "MOTION_CHANNELS",
     "Assignment",
+    "BodyFrameLabels",
     "BodyFramePredictor",
     "BodyFramePrior",
     "FrameFits",
@@ -60,6 +64,7 @@ __all__ = [
     "frame_motion",
     "fit_frames",
     "fit_rigid",
+    "label_body_frame",
     "locate_markers",
     "predict_from_fits",
     "rotation_matrix",

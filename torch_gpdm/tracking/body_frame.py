@@ -187,9 +187,10 @@ class BodyFramePredictor:
         ``data (T, D)`` (:func:`body_frame_data`; NaN where unseen)."""
         raise NotImplementedError
 
-    def predict(self, markers: torch.Tensor) -> torch.Tensor:
+    def predict(self, markers: torch.Tensor, frames: Sequence[int] | None = None) -> torch.Tensor:
         """Frame t's markers ``(T, M, 3)`` (torso and limbs; NaN for the other markers, the first
-        two frames and where the body frame of t-1 or t-2 is missing) from frames t-1 and t-2."""
+        two frames and where the body frame of t-1 or t-2 is missing) from frames t-1 and t-2;
+        ``frames``: predict only these (the rest NaN; e.g. the last, for a labeller)."""
         markers = torch.as_tensor(markers)
         data, rotation, origin = body_frame_data(markers, self.torso, self.limbs, motion=self.motion)
         out = torch.full_like(markers, torch.nan)
@@ -197,7 +198,13 @@ class BodyFramePredictor:
             return out
         framed = torch.isfinite(rotation).all(-1).all(-1)
         seen = torch.isfinite(data)
-        rows = (framed[1:-1] & framed[:-2] & seen[1:-1].any(1) & seen[:-2].any(1)).nonzero().flatten() + 2
+        usable = torch.zeros(markers.shape[0], dtype=torch.bool, device=markers.device)
+        usable[2:] = framed[1:-1] & framed[:-2] & seen[1:-1].any(1) & seen[:-2].any(1)
+        if frames is not None:
+            wanted = torch.zeros_like(usable)
+            wanted[torch.as_tensor(list(frames), dtype=torch.long, device=markers.device)] = True
+            usable &= wanted
+        rows = usable.nonzero().flatten()
         if len(rows) == 0:
             return out
         model_next, model_now = self.step(data, rows)
