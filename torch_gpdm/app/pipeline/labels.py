@@ -6,11 +6,14 @@ skeleton, e.g. the ``model.pt`` of an earlier pipeline run), every frame's point
 unnamed, and tracked with ``track_markers(..., unlabeled=True)``: the first frame is labelled from the
 prior's poses, every later one by the tracker's prediction (gating + Hungarian assignment). The
 labelled points, named after the skeleton's markers (AEML names for the bat), replace the tracks.
+A body-frame prior (``torch-gpdm body-prior``) labels them as its own markers instead, with
+:func:`torch_gpdm.app.body_tracking.label_points_body_frame` (as ``torch-gpdm track --unlabeled``).
 """
 
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -33,9 +36,14 @@ def label_tracks_with_prior(points: np.ndarray, prior_path, tree, *, marker_nois
             skeleton lacks (:func:`torch_gpdm.app.measurement.load_prior`); the first frame with points shows
             fewer than 3.
     """
+    from torch_gpdm.model import GPDM
+
+    from ..body_prior import body_frame_metadata
     from ..marker_tracking import label_points, skeleton_markers
     from ..measurement import load_prior
 
+    if Path(prior_path).is_file() and body_frame_metadata(GPDM.load(prior_path)) is not None:
+        return _label_with_body_frame(points, prior_path)
     model = load_prior(prior_path, tree)
     skeleton_points, names = skeleton_markers(tree)
     points = torch.as_tensor(np.asarray(points, dtype=np.float64), dtype=model.X.dtype)
@@ -56,3 +64,26 @@ def label_tracks_with_prior(points: np.ndarray, prior_path, tree, *, marker_nois
     log.info("labelled %.0f%% of the markers' frames from %d unnamed tracks with prior %s (%d frames coasted)",
              100 * summary["labelled_fraction"], points.shape[1], prior_path, summary["coasted_frames"])
     return names, labelled.numpy(), summary
+
+
+def _label_with_body_frame(points: np.ndarray, prior_path) -> tuple[list[str], np.ndarray, dict]:
+    """:func:`label_tracks_with_prior` with a body-frame prior: its markers, labelled by
+    :func:`torch_gpdm.app.body_tracking.label_points_body_frame`."""
+    from ..body_prior import load_body_frame_prior
+    from ..body_tracking import label_points_body_frame
+
+    prior, layout, entry = load_body_frame_prior(prior_path)
+    points = np.asarray(points, dtype=np.float64)
+    try:
+        labels, labelled, gate = label_points_body_frame(points, prior, entry)
+    except ValueError as error:
+        raise ValueError(f"session: {error}") from error
+    seen = np.isfinite(points).all(-1)
+    given = np.isfinite(labelled).all(-1)
+    summary = {"prior": str(prior_path), "prior_kind": "body_frame", "gate": round(gate, 4),
+               "labelled_fraction": float(given.mean()),
+               "points_labelled": float(given.sum() / max(int(seen.sum()), 1)),
+               "searched_frames": int(labels.searched.sum())}
+    log.info("labelled %.0f%% of the markers' frames from %d unnamed tracks with body-frame prior %s",
+             100 * summary["labelled_fraction"], points.shape[1], prior_path)
+    return layout, labelled, summary
