@@ -28,8 +28,8 @@ from torch_gpdm.training import fit
 
 log = logging.getLogger("torch_gpdm.body_prior")
 
-__all__ = ["DEFAULT_TORSO", "METADATA_KEY", "body_frame_metadata", "load_body_frame_prior", "marker_spacing",
-           "shared_limbs", "train_body_frame_prior", "training_runs"]
+__all__ = ["DEFAULT_TORSO", "METADATA_KEY", "SEEN_SHARE", "body_frame_metadata", "load_body_frame_prior",
+           "marker_spacing", "shared_limbs", "train_body_frame_prior", "training_runs"]
 
 #: the bat layout's torso markers that set the body frame: sternum, lumbar, right shoulder
 DEFAULT_TORSO = ("str", "lmb", "shdR")
@@ -37,9 +37,14 @@ DEFAULT_TORSO = ("str", "lmb", "shdR")
 METADATA_KEY = "body_frame"
 
 
+#: a flight "has" a marker seen in at least this share of its frames (a name with no values, or a
+#: marker lost most of the time, would cut every training run)
+SEEN_SHARE = 0.5
+
+
 def shared_limbs(flights: Sequence, torso: Sequence[str]) -> list[str]:
-    """The markers every flight (:class:`capture.files.MarkerTrajectories`) has, less the
-    ``torso``, in the first flight's order.
+    """The markers every flight (:class:`capture.files.MarkerTrajectories`) has, seen in at least
+    :data:`SEEN_SHARE` of its frames, less the ``torso``, in the first flight's order.
 
     Raises:
         ValueError: a flight lacks a torso marker, or no limb marker is shared.
@@ -49,10 +54,35 @@ def shared_limbs(flights: Sequence, torso: Sequence[str]) -> list[str]:
         if missing:
             raise ValueError(f"{flight.source or 'a flight'} lacks the torso marker(s) {', '.join(missing)} "
                              f"(the body frame needs {', '.join(torso)})")
-    shared = [name for name in flights[0].names if name not in torso and all(name in f.names for f in flights)]
+
+    def has(flight, name: str) -> bool:
+        if name not in flight.names:
+            return False
+        return float(np.isfinite(np.asarray(flight.select([name]).points)).all(-1).mean()) >= SEEN_SHARE
+
+    shared = [name for name in flights[0].names if name not in torso and all(has(f, name) for f in flights)]
     if not shared:
-        raise ValueError("the flights share no marker besides the torso: nothing for the prior to model")
+        raise ValueError("the flights share no marker besides the torso that each sees in half its frames or more: "
+                         "nothing for the prior to model")
     return shared
+
+
+def _pca_fill_where_possible(block: np.ndarray) -> np.ndarray:
+    """:func:`capture.gapfill.pca_fill` of body-frame limbs ``(T, L, 3)``; where no frame sees every
+    limb, of the limbs seen in 90 % of the frames or more (the rest keep their gaps)."""
+    from capture.gapfill import pca_fill
+
+    try:
+        return pca_fill(block)
+    except ValueError:
+        frequent = np.isfinite(block).all(-1).mean(0) >= 0.9
+        out = block.copy()
+        if frequent.any():
+            try:
+                out[:, frequent] = pca_fill(block[:, frequent])
+            except ValueError:
+                pass
+        return out
 
 
 def marker_spacing(points: np.ndarray) -> float:
@@ -71,15 +101,13 @@ def training_runs(flights: Sequence, step: int, *, torso: Sequence[str], limbs: 
                   offsets: int | None = None) -> list[torch.Tensor]:
     """The body-frame training sequences ``(T_i, 3L + 6)`` of ``flights`` at every ``step``-th
     frame (module docstring; ``offsets`` as :func:`train_body_frame_prior`)."""
-    from capture.gapfill import pca_fill
-
     offsets = max(1, step // 8) if offsets is None else int(offsets)
     layout = list(torso) + list(limbs)
     runs = []
     for flight in flights:
         markers = torch.as_tensor(np.asarray(flight.select(layout).points, dtype=np.float64))
-        runs += body_frame_runs(markers, [0, 1, 2], range(3, len(layout)), step, offsets=offsets, fill=pca_fill,
-                                motion=True)
+        runs += body_frame_runs(markers, [0, 1, 2], range(3, len(layout)), step, offsets=offsets,
+                                fill=_pca_fill_where_possible, motion=True)
     return runs
 
 

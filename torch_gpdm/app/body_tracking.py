@@ -28,15 +28,16 @@ import torch
 
 from torch_gpdm.tracking import label_body_frame
 
-from .body_prior import load_body_frame_prior
+from .body_prior import load_body_frame_prior, marker_spacing
 from .marker_tracking import FILLED, FLAGS, MISSING, OBSERVED, RELABELLED, TrackedMarkers
 
 log = logging.getLogger("torch_gpdm.track")
 
 __all__ = ["GATE_SPACINGS", "fill_gaps_body_frame", "label_points_body_frame", "limb_templates", "track_body_frame"]
 
-#: the labeller's default gate, in the training markers' median spacing (a pair farther than half
-#: the spacing between neighbouring markers could as well be the neighbour)
+#: the labeller's default gate, in median spacings between neighbouring points (the smaller of the
+#: points being labelled and the training markers): a point farther than half that from a marker's
+#: prediction could as well be its neighbour, or a marker the prior does not model
 GATE_SPACINGS = 0.5
 #: limb templates kept for the labeller's start search (evenly spaced training frames)
 _TEMPLATES = 300
@@ -52,7 +53,8 @@ def limb_templates(model, limbs: int) -> np.ndarray:
 def label_points_body_frame(points, prior, entry: dict, *, gate: float | None = None, templates=None):
     """Label unlabelled ``points (T, K, 3)`` (NaN: none) as the prior's layout markers:
     ``(labels, labelled (T, M, 3), gate)`` (:class:`torch_gpdm.tracking.BodyFrameLabels`), with
-    ``gate`` (default :data:`GATE_SPACINGS` times the training markers' median spacing).
+    ``gate`` (default :data:`GATE_SPACINGS` times the median nearest-neighbour spacing of the points,
+    or of the training markers where that is smaller).
     ``prior``: any body-frame predictor; ``templates``: its start-search shapes (default
     :func:`limb_templates` of ``prior.model``, the GPDM's training frames).
 
@@ -64,7 +66,8 @@ def label_points_body_frame(points, prior, entry: dict, *, gate: float | None = 
         raise ValueError(f"points must be (T, K, 3), got shape {points.shape}")
     if not (np.isfinite(points).all(-1).sum(-1) >= 3).any():
         raise ValueError("no frame shows 3 or more points: nothing to label")
-    gate = GATE_SPACINGS * float(entry["spacing"]) if gate is None else float(gate)
+    if gate is None:
+        gate = GATE_SPACINGS * min(float(entry["spacing"]), marker_spacing(points))
     if templates is None:
         templates = limb_templates(prior.model, len(prior.limbs))
     labels = label_body_frame(points, prior, torso_shape=np.asarray(entry["torso_shape"]), templates=templates,

@@ -125,3 +125,37 @@ def test_bad_input_is_named_before_any_work(tmp_path, trained, flight, capsys):
     out = tmp_path / "tracked"
     assert main(["track", str(lacking), "--prior", str(trained[0]), "--out", str(out)]) == 2
     assert "needs the torso marker(s) lmb" in capsys.readouterr().err and not (out / "report.json").exists()
+
+
+def test_an_unseen_real_flight_is_labelled_from_scratch_with_few_wrong_labels(tmp_path, shared_file):
+    """Cynopterus: a prior on trials 02-05 at every 16th frame (~60 fps) labels all 28 of trial 01's
+    markers, shuffled (its membrane markers, which the prior does not model, are distractors); the
+    truth is the file's own names. At most 1 % of the modelled markers labelled wrong, and most of
+    them labelled right."""
+    files = [shared_file(f"bat_brown_aeml_kinematics/BatData_Riskin_Cynopterus_{k:02d}.csv") for k in range(1, 6)]
+    prior = tmp_path / "prior.pt"
+    assert main(["body-prior", *map(str, files[1:]), "--every", "16", "--rounds", "20", "--out", str(prior)]) == 0
+    from capture.files import read_markers
+
+    flight = read_markers(files[0]).rows(0, 320, 16)  # 20 frames
+    _, layout, _ = load_body_frame_prior(prior)
+    rng = np.random.default_rng(0)
+    points = flight.points.copy()
+    for t in range(len(points)):
+        points[t] = points[t, rng.permutation(points.shape[1])]
+    source = tmp_path / "shuffled.csv"
+    write_markers_csv(source, flight.names, points)
+    out = tmp_path / "tracked"
+    assert main(["track", str(source), "--prior", str(prior), "--out", str(out), "--unlabeled", "--every", "1"]) == 0
+    tracked = read_markers_csv(out / "markers.csv")
+    flags = np.genfromtxt(out / "flags.csv", delimiter=",", dtype=str, skip_header=1)[:, 1:]
+    labelled = (flags == "observed") | (flags == "relabelled")
+    lacking = [k for k, name in enumerate(tracked.names) if name not in flight.names]  # modelled, not in trial 01
+    assert not labelled[:, lacking].any()
+    have = [k for k, name in enumerate(tracked.names) if name in flight.names]
+    truth = flight.select([tracked.names[k] for k in have]).points
+    labelled = labelled[:, have]
+    right = labelled & np.isclose(tracked.points[:, have], truth, atol=1e-6).all(-1)
+    visible = np.isfinite(truth).all(-1)
+    assert (labelled & ~right).sum() <= 0.01 * visible.sum()
+    assert right.sum() >= 0.6 * visible.sum()

@@ -116,7 +116,7 @@ def register(commands) -> None:
                         "units, cm for the bat); default 0.3")
     parser.add_argument("--gate", type=positive_float, help="body-frame prior, --unlabeled: the farthest a point "
                         "may lie from a marker's prediction to be labelled as it (data units); default half the "
-                        "training markers' median spacing")
+                        "median spacing between neighbouring points (or training markers, if smaller)")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
     parser.set_defaults(run=cmd_track)
 
