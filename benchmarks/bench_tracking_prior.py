@@ -23,19 +23,25 @@ the three frames before it, the same set for every method. Caveat: the held-out 
 skeleton and joint fit come from its own pipeline run (its lengths calibrated on the whole
 flight), for the tracker, PCA and the floor alike.
 
-Body-frame prior (``gpdm_body_frame``, :class:`torch_gpdm.tracking.BodyFramePrior`): a GPDM (q=3,
-second order, linear + RBF dynamics, B-GPDM balance) on the limb markers every training flight
-has, in the frame of the torso markers ``str``, ``lmb``, ``shdR``, with the frame's own motion
-between frames as six more channels; trained at the tested step from ``step // 8`` starting
-frames per flight, each flight's gaps filled in the body frame by PCA first. It predicts frame t
-from a causal 5-frame window ending at t-1 (latents by MAP under its dynamics), its predicted
-change added to frame t-1's own coordinates and motion. ``pca_ar2_body_frame`` is PCA + AR(2) on
-the same data in the same steps (a simple model in the same representation). These predict only
-the markers they model (torso + shared limbs), so every method is also scored on that set
-(``"markers": "body_frame"`` lines, with their own target line; the body-frame PCA joins the simple
-models there); the labelling test adds a history labeller on each body-frame predictor (given the
-same first three frames' labels as the constant-acceleration one, which it falls back to for the
-markers it does not model).
+Body-frame prior (``gpdm_body_frame``, :class:`torch_gpdm.tracking.BodyFramePrior`, trained by
+:func:`torch_gpdm.app.body_prior.train_body_frame_prior` as ``torch-gpdm body-prior`` does): a GPDM
+(q=3, second order, linear + RBF dynamics, B-GPDM balance) on the skeleton's limb markers every
+training flight has, in the frame of the torso markers ``str``, ``lmb``, ``shdR``, with the frame's
+own motion between frames as six more channels; trained at the tested step from ``step // 8``
+starting frames per flight, each flight's gaps filled in the body frame by PCA first. It predicts
+frame t from a causal 5-frame window ending at t-1 (latents by MAP under its dynamics), its
+predicted change added to frame t-1's own coordinates and motion. ``pca_ar2_body_frame`` is PCA +
+AR(2) on the same data in the same steps (a simple model in the same representation). These
+predict only the markers they model (torso + shared limbs), so every method is also scored on that
+set (``"markers": "body_frame"`` lines, with their own target line; the body-frame PCA joins the
+simple models there). The labelling test adds ``torch-gpdm track --unlabeled``'s body-frame
+labeller (:func:`torch_gpdm.tracking.label_body_frame`: torso first, the limbs in the frame the
+torso shows, a shape search to start and recover; gate half the median spacing between
+neighbouring points, or between the training markers where that is smaller) with each body-frame
+predictor. It starts from scratch (no frame's labels given), labels only the markers it models
+and leaves the other points unlabelled; it is scored over every visible marker and over the
+markers it models (``modelled_markers``, against the constant-acceleration labeller on the same
+markers).
 
 Manifold floor: each frame's best fit by the tracker's own measurement model (the same
 ``fit_frames`` search on the frame's own markers): a prediction through the prior comes no closer
@@ -79,17 +85,15 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from capture.gapfill import pca_fill
 from kinematics import resolve_markers
-from torch_gpdm import GPDM, fit
+from torch_gpdm.app.body_prior import METADATA_KEY, train_body_frame_prior, training_runs
+from torch_gpdm.app.body_tracking import label_points_body_frame, limb_templates
 from torch_gpdm.app.marker_tracking import label_points, skeleton_markers
 from torch_gpdm.app.measurement import SkeletonMeasurement, track_markers
 from torch_gpdm.tracking import (
     BodyFramePredictor,
     BodyFramePrior,
     TrackerSettings,
-    body_frame_channels,
-    body_frame_runs,
     fit_frames,
     predict_from_fits,
 )
@@ -183,29 +187,6 @@ def body_frame_names(flights: list[Flight]) -> list[str] | None:
     return [n for n in shared if n not in TORSO]
 
 
-def body_frame_training(flights: list[Flight], limbs: list[str], step: int, *, motion: bool) -> list[torch.Tensor]:
-    """Body-frame runs of the flights at every ``step``-th frame, from ``step // 8`` evenly spaced
-    starting frames (about as many frames at every rate), each flight's gaps first filled in the
-    body frame by PCA (Gløersen & Federolf 2016, ``capture.gapfill.pca_fill``): a run needs every
-    limb marker, and one missing tip would cut it."""
-    runs = []
-    for flight in flights:
-        markers = torch.as_tensor(flight.markers.select(list(TORSO) + limbs).points)
-        runs += body_frame_runs(markers, [0, 1, 2], list(range(3, 3 + len(limbs))), step, offsets=max(1, step // 8),
-                                fill=pca_fill, motion=motion)
-    return runs
-
-
-def train_body_frame_prior(runs: list[torch.Tensor], limbs: list[str], *, motion: bool, latent_dim: int,
-                           balance: float, rounds: int, kernel: str = "linear+rbf") -> GPDM:
-    """A GPDM (second order, linear + RBF dynamics) on body-frame limb coordinates."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        model = GPDM(runs, latent_dim=latent_dim, order=2, kernel=kernel,
-                     channels=body_frame_channels(limbs, motion=motion))
-        return fit(model, balance=balance, rounds=rounds, iterations=10).model
-
-
 @dataclasses.dataclass
 class BodyFrameMethods:
     """The body-frame predictors by method name, all on the markers ``TORSO + limbs`` in that
@@ -213,6 +194,8 @@ class BodyFrameMethods:
 
     predictors: dict[str, BodyFramePredictor]
     limbs: list[str]
+    #: the GPDM's ``metadata["body_frame"]`` (torso shape and marker spacing, for the labeller)
+    entry: dict
 
     def predict(self, method: str, markers: torch.Tensor, names: list[str], *, fill: bool = False) -> torch.Tensor:
         """``method``'s one-step markers ``(T, M, 3)`` for a flight's markers named ``names``
@@ -231,17 +214,22 @@ class BodyFrameMethods:
 
 def body_frame_predictors(training: list[Flight], flight: Flight, step: int, *, latent_dim: int = 3,
                           balance="auto", rounds: int = 50) -> BodyFrameMethods | None:
-    """The body-frame GPDM and PCA + AR(2) on the training flights at every ``step``-th frame
-    (``None`` when a flight lacks a torso marker): both with the frame's motion as channels, the
-    GPDM second order with linear + RBF dynamics and (default) B-GPDM's balance."""
+    """The body-frame GPDM (:func:`torch_gpdm.app.body_prior.train_body_frame_prior`, as
+    ``torch-gpdm body-prior`` trains it) and PCA + AR(2) on the same runs, on the training flights'
+    skeleton markers at every ``step``-th frame (``None`` when a flight lacks a torso marker)."""
     if body_frame_names(training + [flight]) is None:
         return None
     limbs = body_frame_names(training)
-    runs = body_frame_training(training, limbs, step, motion=True)
-    model = train_body_frame_prior(runs, limbs, motion=True, latent_dim=latent_dim, balance=balance, rounds=rounds)
+    markers = [f.markers for f in training]
+    runs = training_runs(markers, step, torso=TORSO, limbs=limbs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = train_body_frame_prior(markers, step, torso=TORSO, limbs=limbs, latent_dim=latent_dim,
+                                       balance=balance, rounds=rounds)
     indices = ([0, 1, 2], range(3, 3 + len(limbs)))
     return BodyFrameMethods({"gpdm_body_frame": BodyFramePrior(model, *indices),
-                             "pca_ar2_body_frame": BodyFramePCA(runs, latent_dim, *indices, motion=True)}, limbs)
+                             "pca_ar2_body_frame": BodyFramePCA(runs, latent_dim, *indices, motion=True)}, limbs,
+                            model.metadata[METADATA_KEY])
 
 
 def pca_prediction(pca: PCAAR2, flight: Flight, channels: list[str], step: int, points: list[str]) -> torch.Tensor:
@@ -284,14 +272,11 @@ def label_scores(marker_of_point: np.ndarray, order: np.ndarray, visible: np.nda
             "visible": int(visible.sum())}
 
 
-def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacing: float,
-                                   predictor=None) -> np.ndarray:
+def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacing: float) -> np.ndarray:
     """Label ``points (T, K, 3)`` frame by frame: the first three frames from the truth, then each
     frame's points one-to-one (Hungarian) to the markers' predictions from their own labelled
-    history, pairs beyond ``spacing`` left unlabelled. ``(T, K)`` marker of each point (-1: none).
-    ``predictor``: ``placed (t, K, 3) -> (K, 3)`` frame t's markers from the labelled history
-    (NaN where it has none); default and fallback: constant acceleration, else velocity, else
-    the last place."""
+    history (constant acceleration, else velocity, else the last place), pairs beyond ``spacing``
+    left unlabelled. ``(T, K)`` marker of each point (-1: none)."""
     frames, count, _ = points.shape
     placed = np.full((frames, count, 3), np.nan)  # marker -> its labelled point, per frame
     out = np.full((frames, count), -1)
@@ -302,9 +287,6 @@ def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacin
         y1, y2, y3 = placed[t - 1], placed[t - 2], placed[t - 3]
         prediction = np.where(np.isfinite(y3).all(-1, keepdims=True), 3 * y1 - 3 * y2 + y3,
                               np.where(np.isfinite(y2).all(-1, keepdims=True), 2 * y1 - y2, y1))
-        if predictor is not None:
-            model = predictor(placed[:t])
-            prediction = np.where(np.isfinite(model).all(-1, keepdims=True), model, prediction)
         # a marker lost for a frame is predicted from its last place
         last = np.full((count, 3), np.nan)
         for back in range(t - 1, -1, -1):
@@ -323,18 +305,6 @@ def constant_acceleration_labeller(points: np.ndarray, order: np.ndarray, spacin
         out[t, seen[cols[keep]]] = have[rows[keep]]
         placed[t, have[rows[keep]]] = points[t, seen[cols[keep]]]
     return out
-
-
-def body_frame_labeller(body: BodyFrameMethods, method: str, names: list[str]):
-    """The labeller's ``predictor``: frame t's markers from the labelled frames t-1 and t-2 by the
-    body-frame ``method`` (NaN for the markers it does not model)."""
-
-    def predict(placed: np.ndarray) -> np.ndarray:
-        history = torch.as_tensor(placed[-2:])
-        window = torch.cat([history, torch.full_like(history[:1], float("nan"))])
-        return body.predict(method, window, names)[2].numpy()
-
-    return predict
 
 
 def labelling(model, flight: Flight, step: int, generator: torch.Generator,
@@ -373,12 +343,24 @@ def labelling(model, flight: Flight, step: int, generator: torch.Generator,
     out = {"gpdm_prior": {**label_scores(gpdm, order, scored), "seconds": round(gpdm_seconds, 1)},
            "constant_acceleration_hungarian": {**label_scores(constant, order, scored), "gate_cm": round(spacing, 2)},
            "constant_acceleration_hungarian_ungated": label_scores(ungated, order, scored)}
-    for method in body.predictors if body is not None else ():
-        began = time.perf_counter()
-        predictor = body_frame_labeller(body, method, names)
-        labels = constant_acceleration_labeller(points.numpy(), order, spacing, predictor)
-        out[f"{method}_hungarian"] = {**label_scores(labels, order, scored),
-                                      "seconds": round(time.perf_counter() - began, 1)}
+    if body is not None:
+        layout = list(TORSO) + body.limbs
+        modelled = np.isin(order, [names.index(n) for n in layout if n in names])
+        constant_modelled = label_scores(constant, order, scored & modelled)
+        out["constant_acceleration_hungarian"]["modelled_markers"] = constant_modelled
+        templates = limb_templates(body.predictors["gpdm_body_frame"].model, len(body.limbs))
+        for method, predictor in body.predictors.items():
+            began = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                labels, _, gate = label_points_body_frame(points.numpy(), predictor, body.entry, templates=templates)
+            # the labeller's markers as the flight's (a marker the flight lacks: never the truth)
+            of_flight = np.array([names.index(n) if n in names else -2 for n in layout])
+            ours = np.where(labels.marker_of_point >= 0, of_flight[labels.marker_of_point], -1)
+            out[f"{method}_labeller"] = {**label_scores(ours, order, scored),
+                                         "modelled_markers": label_scores(ours, order, scored & modelled),
+                                         "searched_frames": int(labels.searched.sum()), "gate_cm": round(gate, 2),
+                                         "seconds": round(time.perf_counter() - began, 1)}
     return out
 
 
@@ -538,14 +520,22 @@ def main() -> None:
                      gpdm_over=against, ratio=ratios, target=limit, met=bool(min(ratios.values()) <= limit),
                      best_simple=best)
     if labels:
-        totals = {k: {m: float(np.average([v[m] for v in values], weights=[v["visible"] for v in values]))
-                      for m in ("wrong", "unlabelled")} for k, values in labels.items()}
-        constant = totals["constant_acceleration_hungarian"]
-        met = {k: bool(v["wrong"] <= 0.5 * constant["wrong"] and v["unlabelled"] <= constant["unlabelled"])
-               for k, v in totals.items() if k.startswith("gpdm")}
-        emit(NAME, stage="labelling_target", step=args.label_step, **{k: {m: round(x, 4) for m, x in v.items()}
-                                                                      for k, v in totals.items()},
-             met=met)
+        def pooled_scores(values: list[dict]) -> dict:
+            return {m: round(float(np.average([v[m] for v in values], weights=[v["visible"] for v in values])), 4)
+                    for m in ("wrong", "unlabelled")}
+
+        def met_against(totals: dict) -> dict:
+            constant = totals["constant_acceleration_hungarian"]
+            return {k: bool(v["wrong"] <= 0.5 * constant["wrong"] and v["unlabelled"] <= constant["unlabelled"])
+                    for k, v in totals.items() if k.startswith(("gpdm", "pca_ar2"))}
+
+        totals = {k: pooled_scores(values) for k, values in labels.items()}
+        emit(NAME, stage="labelling_target", step=args.label_step, markers="all", **totals, met=met_against(totals))
+        modelled = {k: pooled_scores([v["modelled_markers"] for v in values]) for k, values in labels.items()
+                    if all("modelled_markers" in v for v in values)}
+        if modelled:
+            emit(NAME, stage="labelling_target", step=args.label_step, markers="body_frame", **modelled,
+                 met=met_against(modelled))
     emit(NAME, stage="done", seconds=round(time.perf_counter() - started, 1), contended=True)
 
 
