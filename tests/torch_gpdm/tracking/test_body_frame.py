@@ -207,3 +207,22 @@ def test_a_wingbeat_long_gap_is_filled_far_better_than_by_interpolation(trained_
     spline = torch.as_tensor(interpolate_gaps(gappy.numpy(), method="spline"))
     assert float(error.median()) < 0.1 * float((spline[15:27, 4] - markers[15:27, 4]).norm(dim=-1).median())
     assert float((filled[5, 3] - markers[5, 3]).norm()) < 0.05
+
+
+def test_the_flights_own_offset_is_averaged_over_frames_not_taken_from_one(trained_prior):
+    """The tip sits 0.4 off the training flights' (its own marker placement) and carries marker noise
+    in every frame: the offset averaged over frames either side of the gap carries less of the two
+    edge frames' noise into the gap than each edge frame's own residual."""
+    markers, _, _, _ = _flight(40, 0.5, seed=10)
+    generator = torch.Generator().manual_seed(11)
+    rotation, _ = body_frames(markers[:, :3])
+    markers[:, 4] += 0.4 * rotation[:, :, 2]  # off the loop by 0.4 along the body's z axis
+    truth = markers.clone()
+    markers[:, 4] += 0.1 * torch.randn(markers[:, 4].shape, generator=generator, dtype=torch.float64)
+    markers[15:27, 4] = float("nan")
+    prior = BodyFramePrior(trained_prior, [0, 1, 2], [3, 4])
+    errors = {k: float((prior.fill(markers, offset_frames=k)[15:27, 4] - truth[15:27, 4]).norm(dim=-1).median())
+              for k in (0, 6)}
+    assert errors[6] < 0.5 * errors[0] and errors[6] < 0.25, errors
+    with pytest.raises(ValueError, match="offset_frames"):
+        prior.fill(markers, offset_frames=-1)
