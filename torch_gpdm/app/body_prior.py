@@ -39,7 +39,7 @@ METADATA_KEY = "body_frame"
 
 #: a flight "has" a marker seen in at least this share of its frames (a name with no values, or a
 #: marker lost most of the time, would cut every training run)
-SEEN_SHARE = 0.5
+SEEN_SHARE = 0.25
 
 
 def shared_limbs(flights: Sequence, torso: Sequence[str]) -> list[str]:
@@ -62,8 +62,8 @@ def shared_limbs(flights: Sequence, torso: Sequence[str]) -> list[str]:
 
     shared = [name for name in flights[0].names if name not in torso and all(has(f, name) for f in flights)]
     if not shared:
-        raise ValueError("the flights share no marker besides the torso that each sees in half its frames or more: "
-                         "nothing for the prior to model")
+        raise ValueError(f"the flights share no marker besides the torso that each sees in {SEEN_SHARE:.0%} of its "
+                         "frames or more: nothing for the prior to model")
     return shared
 
 

@@ -70,8 +70,10 @@ def _track(args, source: Path, prior: Path, out: Path) -> int:
             raise ValueError(f"{source} is in {markers.unit}, the prior {prior} in {body['unit']}: convert the "
                              "markers to the prior's unit")
         if body.get("step") and int(body["step"]) != args.every:
-            log.warning("the prior was trained at every %dth frame of its training files; tracking every %dth frame "
-                        "of %s (the dynamics expect the trained rate)", int(body["step"]), args.every, source)
+            log.warning("the prior was trained at every %d-th frame of its training files and %s is tracked at every "
+                        "%d-th: its dynamics expect the trained rate (if the file is not already at that rate, pass "
+                        "--every %d for a file at the training files' rate)", int(body["step"]), source, args.every,
+                        int(body["step"]))
         tracked = track_body_frame(markers, checkpoint, unlabeled=args.unlabeled, gate=args.gate)
     else:
         tracked = track_marker_trajectories(markers, model, tree, unlabeled=args.unlabeled,
