@@ -6,8 +6,8 @@ The prior's markers are its ``layout``: three torso markers, then the limbs it m
 (:func:`torch_gpdm.app.body_prior.load_body_frame_prior`).
 
 Labelled input: the input's own values stay. The gaps are filled in two steps: the torso
-markers' gaps by PCA of the prior's markers in the trial itself (Gløersen & Federolf 2016,
-:func:`capture.gapfill.pca_fill`; frames that see 3 or more of them), so that more frames have a
+markers' gaps by PCA of the torso markers in the trial itself (Gløersen & Federolf 2016,
+:func:`capture.gapfill.pca_fill`; frames that see two of the three), so that more frames have a
 body frame; then the limbs' gaps by the prior (:meth:`~torch_gpdm.tracking.BodyFramePrior.fill`:
 each frame's latent from what it shows, the trial's own offset from the model interpolated
 across the gap). Markers the prior does not model are filled by PCA of all the trial's markers
@@ -85,21 +85,24 @@ def fill_gaps_body_frame(positions: np.ndarray, prior) -> tuple[np.ndarray, np.n
     seen = np.isfinite(positions).all(-1)
     by_pca = np.zeros(seen.shape, dtype=bool)
     torso = prior.torso
-    rows = seen.sum(1) >= 3
+    # the torso's own PCA (its three markers move almost rigidly): with the limbs in it, their
+    # larger motion blurs the fill, and a torso marker off by a millimetre turns a wingtip in the
+    # body frame by far more
+    rows = seen[:, torso].sum(1) >= 2
     if (~seen[:, torso]).any() and rows.any():
         try:
-            pca = pca_fill(positions[rows])
+            pca = pca_fill(positions[rows][:, torso])
         except ValueError as error:  # too few complete frames: the torso keeps its gaps
             log.warning("torso gaps not filled: %s", error)
         else:
-            block = out[rows]
             hole = ~seen[rows][:, torso]
-            block[:, torso] = np.where(hole[..., None], pca[:, torso], block[:, torso])
+            block = out[rows]
+            block[:, torso] = np.where(hole[..., None], pca, block[:, torso])
             out[rows] = block
             by_pca[np.ix_(rows, torso)] = hole
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # the model's jitter notes, per frame
-        out = prior.fill(torch.as_tensor(out)).cpu().numpy()
+        out = prior.fill(torch.as_tensor(out), filled_frames=torch.as_tensor(by_pca.any(1))).cpu().numpy()
     return out, by_pca
 
 

@@ -253,11 +253,17 @@ class BodyFramePrior(BodyFramePredictor):
         self.model = model
         self.observe = ObservationMap(model)
         self.prior = model.motion_prior()
+        # a channel constant over the training frames (e.g. a synthetic flight's roll) carries no
+        # information, and its learned scale is so large that any value off the constant throws
+        # a latent fitted to it off the manifold: such channels are not used to place latents
+        spread = model.Y.std(0) if model.Y.shape[0] > 1 else torch.zeros_like(model.mean)
+        self.informative = spread > 1e-9 * float(spread.max().clamp(min=1e-300))
 
     def latents(self, data: torch.Tensor) -> torch.Tensor:
         """Each frame's latent ``(T, q)`` fitted to its visible body-frame data ``(T, D)`` on its
-        own (frames with none seen stay NaN)."""
+        own (frames with none seen stay NaN; channels constant in training are not used)."""
         data = torch.as_tensor(data, dtype=self.model.X.dtype, device=self.model.X.device)
+        data = torch.where(self.informative, data, torch.nan)
         out = torch.full((data.shape[0], self.model.latent_dim), torch.nan, dtype=data.dtype, device=data.device)
         rows = torch.isfinite(data).any(1).nonzero().flatten()
         if len(rows):
@@ -284,7 +290,7 @@ class BodyFramePrior(BodyFramePredictor):
         stepped = self.prior.one_step(previous, before, with_variance=False)[0]
         return self.observe(stepped, with_variance=False)[0], self.observe(previous, with_variance=False)[0]
 
-    def fill(self, markers: torch.Tensor, *, offset_frames: int = 6) -> torch.Tensor:
+    def fill(self, markers: torch.Tensor, *, offset_frames: int = 6, filled_frames=None) -> torch.Tensor:
         """The missing limb markers of a whole recording ``(T, M, 3)`` filled offline (a copy;
         markers it does not model, and frames without a body frame, stay as they are).
 
@@ -295,14 +301,27 @@ class BodyFramePrior(BodyFramePredictor):
         over the ``offset_frames`` frames either side (the offset changes slowly, one frame's
         residual also holds that frame's model error), interpolated linearly across the gap.
         (Measured on Cynopterus at ~120 fps, the three wingtips hidden for a wingbeat: 1.07 cm
-        median with each frame's own residual, 1.03 averaged over 2 frames either side, 0.99 over 6.) The frames are fitted on their own, not under the dynamics:
-        over a whole unseen flight the learned dynamics pull the latents off what the markers show
-        (measured on Cynopterus 02 at ~120 fps, a wingtip hidden for a wingbeat: 0.6 cm median
-        model error in the gap frame by frame, 1.2-3.7 cm under the dynamics).
+        median with each frame's own residual, 1.03 averaged over 2 frames either side, 0.99 over 6.)
+        The frames are fitted on their own, not under the dynamics: over a whole unseen flight the
+        learned dynamics pull the latents off what the markers show (measured on Cynopterus 02 at
+        ~120 fps, a wingtip hidden for a wingbeat: 0.6 cm median model error in the gap frame by
+        frame, 1.2-3.7 cm under the dynamics).
+
+        ``filled_frames``: ``(T,)`` frames whose torso was itself filled (e.g. by PCA): their body
+        frame places the markers, but the frame's motion into and out of them is not used to fit
+        latents (it is not an observation, and a small error there moves the latent far).
         """
         markers = torch.as_tensor(markers, dtype=self.model.X.dtype, device=self.model.X.device)
         data, rotation, origin = body_frame_data(markers, self.torso, self.limbs, motion=self.motion)
         count = 3 * len(self.limbs)
+        if filled_frames is not None and self.motion:
+            filled = torch.as_tensor(filled_frames, dtype=torch.bool, device=data.device)
+            if filled.shape != (data.shape[0],):
+                raise ValueError(f"filled_frames must be ({data.shape[0]},) flags, got shape {tuple(filled.shape)}")
+            touched = filled.clone()
+            touched[1:] |= filled[:-1]  # the motion into the frame after one that was filled
+            data = data.clone()
+            data[touched, count:] = torch.nan
         out = markers.clone()
         rows = (torch.isfinite(rotation).all(-1).all(-1) & torch.isfinite(data).any(1)).nonzero().flatten()
         if len(rows) == 0:

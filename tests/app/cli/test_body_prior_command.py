@@ -159,3 +159,17 @@ def test_an_unseen_real_flight_is_labelled_from_scratch_with_few_wrong_labels(tm
     visible = np.isfinite(truth).all(-1)
     assert (labelled & ~right).sum() <= 0.01 * visible.sum()
     assert right.sum() >= 0.6 * visible.sum()
+
+
+def test_a_torso_gap_is_filled_by_pca_and_the_limbs_through_it_by_the_prior(tmp_path, trained, flight):
+    torso, tip = flight.names.index("lmb"), flight.names.index("t3R")
+    points = flight.points.copy()
+    points[10:15, torso] = np.nan  # no body frame there until the torso is filled
+    points[12:14, tip] = np.nan
+    code, tracked, flags, report = _track(tmp_path, flight, trained[0], points)
+    assert code == 0 and report["torso_filled_by_pca"] == 5
+    assert (flags[10:15, torso] == "filled").all() and (flags[12:14, tip] == "filled").all()
+    for marker, rows in ((torso, slice(10, 15)), (tip, slice(12, 14))):
+        error = np.linalg.norm(tracked.points[rows, marker] - flight.points[rows, marker], axis=-1)
+        held = np.linalg.norm(flight.points[rows.start - 1, marker] - flight.points[rows, marker], axis=-1)
+        assert np.median(error) < 0.5 * np.median(held)  # closer than holding the last seen place
