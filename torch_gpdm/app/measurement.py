@@ -31,7 +31,7 @@ from ..model import GPDM
 from ..predict import ObservationMap
 from ..tracking import METHODS, PosedMeasurement, TrackerSettings, TrackResult, track
 
-__all__ = ["CameraMeasurement", "SkeletonMeasurement", "load_prior", "project_points", "track_markers"]
+__all__ = ["CameraMeasurement", "SkeletonMeasurement", "check_prior", "load_prior", "project_points", "track_markers"]
 
 
 def _listing(names: Sequence[str], limit: int = 8) -> str:
@@ -200,7 +200,12 @@ def load_prior(path, tree, *, map_location=None) -> GPDM:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no GPDM checkpoint at {path}")
-    model = GPDM.load(path, map_location=map_location)
+    return check_prior(GPDM.load(path, map_location=map_location), tree, path)
+
+
+def check_prior(model: GPDM, tree, path) -> GPDM:
+    """:func:`load_prior`'s checks on a loaded checkpoint ``model`` (read from ``path``, named in
+    the messages): the model itself, or ``ValueError``."""
     if not model.channels:
         raise ValueError(f"{path}: the checkpoint names no joints (train the GPDM with channels=<joint names>)")
     unknown = [n for n in model.channels if n not in tree.joint_names]

@@ -262,16 +262,21 @@ class BodyFramePrior(BodyFramePredictor):
     def latents(self, data: torch.Tensor) -> torch.Tensor:
         """Each frame's latent ``(T, q)`` fitted to its visible body-frame data ``(T, D)`` on its
         own (frames with none seen stay NaN; channels constant in training are not used)."""
-        data = torch.as_tensor(data, dtype=self.model.X.dtype, device=self.model.X.device)
-        data = torch.where(self.informative, data, torch.nan)
+        data = self._placing(data)
         out = torch.full((data.shape[0], self.model.latent_dim), torch.nan, dtype=data.dtype, device=data.device)
         rows = torch.isfinite(data).any(1).nonzero().flatten()
         if len(rows):
             out[rows] = reconstruct_missing(self.model, data[rows], dynamics=False).latents
         return out
 
-    def step(self, data: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _placing(self, data: torch.Tensor) -> torch.Tensor:
+        """``data (T, D)`` in the model's dtype and device with the channels constant in training
+        set missing: what places latents, per frame and in the window alike."""
         data = torch.as_tensor(data, dtype=self.model.X.dtype, device=self.model.X.device)
+        return torch.where(self.informative, data, torch.nan)
+
+    def step(self, data: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        data = self._placing(data)
         reach = max(self.window, 2)
         used = torch.unique(torch.cat([rows - k for k in range(1, reach + 1)]).clamp(min=0))
         latents = torch.full((data.shape[0], self.model.latent_dim), torch.nan, dtype=data.dtype, device=data.device)

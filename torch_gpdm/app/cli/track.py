@@ -53,13 +53,13 @@ def _track(args, source: Path, prior: Path, out: Path) -> int:
     from ..body_prior import body_frame_metadata
     from ..body_tracking import track_body_frame
     from ..marker_tracking import FLAGS, track_marker_trajectories
-    from ..measurement import load_prior
+    from ..measurement import check_prior
 
     checkpoint = GPDM.load(prior)
     body = body_frame_metadata(checkpoint)
     if body is None:  # a prior on the skeleton's joints: checked against it before the markers are read
         tree = resolve_skeleton(args.skeleton)
-        model = load_prior(prior, tree)
+        model = check_prior(checkpoint, tree, prior)
     markers = read_markers(source)  # CSV, NPZ or C3D
     if args.frames:
         markers = markers.rows(*args.frames)

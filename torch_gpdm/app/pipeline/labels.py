@@ -33,18 +33,21 @@ def label_tracks_with_prior(points: np.ndarray, prior_path, tree, *, marker_nois
 
     Raises:
         FileNotFoundError, ValueError: the prior is missing, names no joints or names joints the
-            skeleton lacks (:func:`torch_gpdm.app.measurement.load_prior`); the first frame with points shows
+            skeleton lacks (:func:`torch_gpdm.app.measurement.check_prior`); the first frame with points shows
             fewer than 3.
     """
     from torch_gpdm.model import GPDM
 
     from ..body_prior import body_frame_metadata
     from ..marker_tracking import label_points, skeleton_markers
-    from ..measurement import load_prior
+    from ..measurement import check_prior
 
-    if Path(prior_path).is_file() and body_frame_metadata(GPDM.load(prior_path)) is not None:
-        return _label_with_body_frame(points, prior_path)
-    model = load_prior(prior_path, tree)
+    if not Path(prior_path).is_file():
+        raise FileNotFoundError(f"no GPDM checkpoint at {prior_path}")
+    checkpoint = GPDM.load(prior_path)
+    if body_frame_metadata(checkpoint) is not None:
+        return _label_with_body_frame(points, checkpoint, prior_path)
+    model = check_prior(checkpoint, tree, prior_path)
     skeleton_points, names = skeleton_markers(tree)
     points = torch.as_tensor(np.asarray(points, dtype=np.float64), dtype=model.X.dtype)
     seen = torch.isfinite(points).all(-1).sum(-1)
@@ -66,13 +69,13 @@ def label_tracks_with_prior(points: np.ndarray, prior_path, tree, *, marker_nois
     return names, labelled.numpy(), summary
 
 
-def _label_with_body_frame(points: np.ndarray, prior_path) -> tuple[list[str], np.ndarray, dict]:
-    """:func:`label_tracks_with_prior` with a body-frame prior: its markers, labelled by
-    :func:`torch_gpdm.app.body_tracking.label_points_body_frame`."""
+def _label_with_body_frame(points: np.ndarray, checkpoint, prior_path) -> tuple[list[str], np.ndarray, dict]:
+    """:func:`label_tracks_with_prior` with a body-frame prior (``checkpoint``, read from
+    ``prior_path``): its markers, labelled by :func:`torch_gpdm.app.body_tracking.label_points_body_frame`."""
     from ..body_prior import load_body_frame_prior
     from ..body_tracking import label_points_body_frame
 
-    prior, layout, entry = load_body_frame_prior(prior_path)
+    prior, layout, entry = load_body_frame_prior(checkpoint)
     points = np.asarray(points, dtype=np.float64)
     try:
         labels, labelled, gate = label_points_body_frame(points, prior, entry)
