@@ -1,5 +1,8 @@
 """One objective + gradient evaluation at N=2000, D=60, q=3, first order, against one
-2000 x 2000 float64 Cholesky in the same process (target: <= 10x the Cholesky)."""
+2000 x 2000 float64 Cholesky in the same process (target: <= 10x the Cholesky): by autograd
+(``neg_log_posterior().backward()``) and by the hand-written gradient a fit's closure uses
+(``torch_gpdm.objective.objective_and_gradients``). ``--frames 130`` is the reference walk's size,
+where per-operation overhead, not the factorisations, sets the cost."""
 
 from __future__ import annotations
 
@@ -9,6 +12,7 @@ import math
 import torch
 
 from torch_gpdm import GPDM
+from torch_gpdm.objective import objective_and_gradients
 
 from _common import best_of, emit
 
@@ -38,6 +42,7 @@ def main() -> None:
     a = torch.randn(args.frames, args.frames, dtype=torch.float64, generator=generator)
     spd = a @ a.T / args.frames + torch.eye(args.frames, dtype=torch.float64)
     objective_seconds = best_of(evaluate, repeats=args.repeats)
+    hand_seconds = best_of(lambda: objective_and_gradients(model), repeats=args.repeats)
     cholesky_seconds = best_of(lambda: torch.linalg.cholesky(spd), repeats=args.repeats)
     emit(
         "objective_gradient",
@@ -46,8 +51,10 @@ def main() -> None:
         latent_dim=3,
         order=1,
         objective_gradient_seconds=objective_seconds,
+        hand_gradient_seconds=hand_seconds,
         cholesky_seconds=cholesky_seconds,
         ratio=objective_seconds / cholesky_seconds,
+        hand_ratio=hand_seconds / cholesky_seconds,
         target_ratio=10.0,
     )
 

@@ -25,7 +25,8 @@ def _exponent_factors(inputs: torch.Tensor, gamma: torch.Tensor) -> tuple[torch.
 
 
 def _forward(inputs, lin, gamma, amp, noise):
-    """Gram matrix ``(N, N)`` and the ``exp(-gamma/2 |u_i - u_j|^2)`` matrix the backward needs."""
+    """Gram matrix ``(N, N)``, and what the backward needs: the ``exp(-gamma/2 |u_i - u_j|^2)``
+    matrix and the exponent's ``left (N, d+2)`` factor (``None`` without an RBF part)."""
     if amp is not None:
         left, right = _exponent_factors(inputs, gamma)
         rbf = left @ right.T  # the exponent: one rank-(d+2) product instead of four passes
@@ -37,18 +38,17 @@ def _forward(inputs, lin, gamma, amp, noise):
         else:
             gram = rbf * amp
     else:
-        rbf = None
+        rbf = left = None
         gram = float(lin) * (inputs @ inputs.T)
     gram.diagonal().add_(noise)
-    return gram, rbf
+    return gram, rbf, left
 
 
-def _backward(grad, needs, inputs, lin, gamma, amp, rbf):
+def _backward(grad, needs, inputs, lin, gamma, amp, rbf, left):
     """Gradients for ``(inputs, lin, gamma, amp, noise)`` from a *symmetric* ``grad (N, N)``,
     which is overwritten."""
     needs_inputs, needs_lin, needs_gamma, needs_amp, needs_noise = needs
-    grad_inputs = torch.zeros_like(inputs) if needs_inputs else None
-    grad_lin = grad_gamma = grad_amp = grad_noise = None
+    grad_inputs = grad_lin = grad_gamma = grad_amp = grad_noise = None
     if needs_noise:
         grad_noise = grad.diagonal().sum()
     if lin is not None and (needs_inputs or needs_lin):
@@ -57,30 +57,34 @@ def _backward(grad, needs, inputs, lin, gamma, amp, rbf):
             grad_lin = (inputs * projected).sum()
         if needs_inputs:
             # d/du_k of lin * u_i . u_j, row k and column k of a symmetric G: 2 G U.
-            grad_inputs += 2.0 * lin * projected
+            grad_inputs = (2.0 * lin) * projected
     if amp is not None and (needs_inputs or needs_gamma or needs_amp):
         weighted = grad.mul_(rbf)  # H = G o exp(...), in place: grad is ours
-        left, right = _exponent_factors(inputs, gamma)
         d = inputs.shape[1]
-        # One thin product gives H U, H 1 and H right (for sum H o exponent = sum_i left_i . (H right)_i).
-        products = weighted @ torch.cat([inputs, torch.ones_like(inputs[:, :1]), right], dim=1)
-        by_row, row_sums, by_right = products[:, :d], products[:, d : d + 1], products[:, d + 1 :]
+        # One thin product H [U, 1, |u|^2] gives everything: with the exponent
+        # e_ij = -gamma/2 (|u_i|^2 + |u_j|^2 - 2 u_i . u_j) and H symmetric,
+        # sum H o e = -gamma (|u|^2 . H1 - sum U o HU).
+        products = weighted @ left
+        by_row, row_sums = products[:, :d], products[:, d : d + 1]
         if needs_amp:
             grad_amp = row_sums.sum()
         if needs_gamma:
-            # d/dgamma of amp * exp(-gamma/2 s) = amp * exp(...) * exponent / gamma
-            grad_gamma = amp / gamma * (left * by_right).sum()
+            # d/dgamma of amp * exp(e) = amp * exp(e) * e / gamma
+            grad_gamma = amp * ((inputs * by_row).sum() - (left[:, d + 1 :] * row_sums).sum())
         if needs_inputs:
             # d/du_k of amp * exp(-gamma/2 |u_i - u_j|^2), rows and columns of H together.
-            grad_inputs -= 2.0 * gamma * amp * (row_sums * inputs - by_row)
+            rbf_part = (-2.0 * gamma * amp) * (row_sums * inputs - by_row)
+            grad_inputs = rbf_part if grad_inputs is None else grad_inputs.add_(rbf_part)
+    if needs_inputs and grad_inputs is None:
+        grad_inputs = torch.zeros_like(inputs)
     return grad_inputs, grad_lin, grad_gamma, grad_amp, grad_noise
 
 
 class _Gram(torch.autograd.Function):
     @staticmethod
     def forward(ctx, inputs, lin, gamma, amp, noise):
-        gram, rbf = _forward(inputs, lin, gamma, amp, noise)
-        ctx.save_for_backward(inputs, lin, gamma, amp, rbf)
+        gram, rbf, left = _forward(inputs, lin, gamma, amp, noise)
+        ctx.save_for_backward(inputs, lin, gamma, amp, rbf, left)
         return gram
 
     @staticmethod
@@ -91,29 +95,45 @@ class _Gram(torch.autograd.Function):
         return _backward(symmetric, ctx.needs_input_grad, *ctx.saved_tensors)
 
 
+def _data_term_forward(inputs, lin, gamma, amp, noise, targets, what):
+    """Value of the data term and what its gradient needs: ``rbf``, ``left`` and the factor ``L``.
+    ``tr(B' K^-1 B) = |L^-1 B|^2``: one triangular solve, half a ``cholesky_solve``."""
+    gram, rbf, left = _forward(inputs, lin, gamma, amp, noise)
+    factor = safe_cholesky(gram, what=what)
+    del gram
+    whitened = torch.linalg.solve_triangular(factor, targets, upper=False)
+    logdet = 2.0 * torch.log(factor.diagonal()).sum()
+    value = 0.5 * targets.shape[-1] * logdet + 0.5 * (whitened * whitened).sum()
+    return value, rbf, left, factor
+
+
+def _data_term_backward(scale, needs, inputs, lin, gamma, amp, rbf, left, factor, targets):
+    """Gradients for ``(inputs, lin, gamma, amp, noise)`` of ``scale`` times the data term, and
+    ``K^-1 B`` (the gradient for the targets, unscaled)."""
+    if not any(needs):
+        return (None,) * 5, torch.cholesky_solve(targets, factor)
+    # dK = 0.5 * g * (C K^-1 - A A') with A = K^-1 B, written over K^-1 in one pass. A from K^-1 is
+    # as accurate as the K^-1 term beside it, and a product instead of two triangular solves.
+    inverse = torch.cholesky_inverse(factor)
+    alpha = inverse @ targets
+    grad_gram = inverse.addmm_(alpha, alpha.T, beta=0.5 * scale * alpha.shape[-1], alpha=-0.5 * scale)
+    return _backward(grad_gram, needs, inputs, lin, gamma, amp, rbf, left), alpha
+
+
 class _DataTerm(torch.autograd.Function):
     @staticmethod
     def forward(ctx, inputs, lin, gamma, amp, noise, targets, what):
-        gram, rbf = _forward(inputs, lin, gamma, amp, noise)
-        factor = safe_cholesky(gram, what=what)
-        del gram
-        alpha = torch.cholesky_solve(targets, factor)
-        logdet = 2.0 * torch.log(factor.diagonal()).sum()
-        ctx.save_for_backward(inputs, lin, gamma, amp, rbf, factor, alpha)
-        return 0.5 * targets.shape[-1] * logdet + 0.5 * (targets * alpha).sum()
+        value, rbf, left, factor = _data_term_forward(inputs, lin, gamma, amp, noise, targets, what)
+        ctx.save_for_backward(inputs, lin, gamma, amp, rbf, left, factor, targets)
+        return value
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_output):
-        inputs, lin, gamma, amp, rbf, factor, alpha = ctx.saved_tensors
+        inputs, lin, gamma, amp, rbf, left, factor, targets = ctx.saved_tensors
         needs = ctx.needs_input_grad
-        scale = float(grad_output)
-        grads = (None,) * 5
-        if any(needs[:5]):
-            # dK = 0.5 * g * (C K^-1 - A A'), written over K^-1 in one pass.
-            grad_gram = torch.cholesky_inverse(factor)
-            grad_gram.addmm_(alpha, alpha.T, beta=0.5 * scale * alpha.shape[-1], alpha=-0.5 * scale)
-            grads = _backward(grad_gram, needs[:5], inputs, lin, gamma, amp, rbf)
+        grads, alpha = _data_term_backward(float(grad_output), needs[:5], inputs, lin, gamma, amp, rbf, left, factor,
+                                           targets)
         grad_targets = grad_output * alpha if needs[5] else None
         return (*grads, grad_targets, None)
 
@@ -139,3 +159,20 @@ def gp_data_term(inputs, targets, *, lin=None, gamma=None, amp=None, noise, what
     differentiable in the inputs, the kernel parameters and the targets."""
     _check_parts(lin, gamma, amp)
     return _DataTerm.apply(inputs, lin, gamma, amp, noise, targets, what)
+
+
+@torch.no_grad()
+def gp_data_term_and_gradients(inputs, targets, *, lin=None, gamma=None, amp=None, noise, what="kernel matrix"):
+    """:func:`gp_data_term` and its gradients, without an autograd graph (a fit's hand-written
+    closure, :mod:`torch_gpdm.objective`).
+
+    Returns:
+        ``(value, grads, grad_targets)``: the scalar term, the gradients for ``(inputs (N, d), lin,
+        gamma, amp, noise)`` (``None`` for a part left out) and ``K^-1 B (N, C)``, the gradient
+        for the targets.
+    """
+    _check_parts(lin, gamma, amp)
+    needs = (True, lin is not None, gamma is not None, amp is not None, True)
+    value, rbf, left, factor = _data_term_forward(inputs, lin, gamma, amp, noise, targets, what)
+    grads, alpha = _data_term_backward(1.0, needs, inputs, lin, gamma, amp, rbf, left, factor, targets)
+    return value, grads, alpha

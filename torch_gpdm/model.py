@@ -27,12 +27,9 @@ from .dynamics import (
 from .errors import CheckpointError
 from .kernels import WANG_KERNEL_CODES, Kernel, RBFKernel, dynamics_kernel, dynamics_kernel_name
 from .linalg import safe_cholesky
+from .objective import LOG_2PI, W_PRIOR_VARIANCE
 from .sparse import INDUCING_INITS, check_inducing_count, collapsed_data_term, column_quadratic_forms, initial_inducing
 from .training import fit as fit_model
-
-#: kappa^2, the variance of the prior on each weight w_d
-W_PRIOR_VARIANCE = 1e6
-LOG_2PI = math.log(2.0 * math.pi)
 
 
 def _as_sequences(data, dtype, device) -> tuple[list[torch.Tensor], torch.dtype, torch.device]:

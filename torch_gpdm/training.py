@@ -8,7 +8,10 @@ Two schedules, both with ``w`` set in closed form at the start of every round:
   hyperparameters held fixed, then hyperparameters with the latents held fixed.
 
 Both stop after ``rounds`` rounds or when a round improves the objective by less than
-``tol * (1 + |objective|)``.
+``tol * (1 + |objective|)``. The optimiser is :class:`torch_gpdm.lbfgs.LBFGS` (not
+``torch.optim.LBFGS``, whose first use imports ``torch._dynamo``: 1.2 s); an exact model on one
+process is evaluated by the hand-written gradient of :mod:`torch_gpdm.objective`, other models by
+autograd.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from tqdm.auto import tqdm
 from .distributed import sync_gradients
 from .dynamics import resolve_balance
 from .errors import GPDMNumericalError
+from .lbfgs import LBFGS
+from .objective import objective_and_gradients, supports_hand_gradients
 
 if TYPE_CHECKING:  # annotations only: the model imports this module, not the reverse
     from .model import GPDM
@@ -107,17 +112,32 @@ class _Objective:
     def __init__(self, model: GPDM, params: list[torch.nn.Parameter], balance: float, history: FitHistory):
         self.model, self.params, self.balance, self.history = model, params, balance, history
         self.best = math.inf
+        # An exact model on one process takes the hand-written gradient (torch_gpdm.objective):
+        # the same values, without autograd's per-operation cost that dominates small fits.
+        names = {id(p): name for name, p in model.named_parameters()}
+        self.by_hand = [names[id(p)] for p in params] if supports_hand_gradients(model) else None
+
+    def _evaluate(self) -> torch.Tensor:
+        if self.by_hand is not None:
+            value, grads = objective_and_gradients(self.model, self.balance, boxed_priors=True,
+                                                   weights_gradient="log_w" in self.by_hand)
+            for p, name in zip(self.params, self.by_hand):
+                p.grad = grads[name]
+            return value
+        value = self.model.neg_log_posterior(self.balance, boxed_priors=True)
+        if torch.isfinite(value):  # the same value on every rank of a data-parallel fit
+            value.backward()
+            if getattr(self.model, "shard", None) is not None:
+                sync_gradients(self.params)
+        return value
 
     def __call__(self) -> torch.Tensor:
         for p in self.params:
             p.grad = None
         self.history.evaluations += 1
         try:
-            value = self.model.neg_log_posterior(self.balance, boxed_priors=True)
-            if torch.isfinite(value):  # the same value on every rank of a data-parallel fit
-                value.backward()
-                if getattr(self.model, "shard", None) is not None:
-                    sync_gradients(self.params)
+            value = self._evaluate()
+            if torch.isfinite(value):
                 if all(p.grad is None or torch.isfinite(p.grad).all() for p in self.params):
                     self.best = min(self.best, value.detach().item())
                     return value.detach()
@@ -131,16 +151,8 @@ class _Objective:
         return torch.tensor(anchor + 1e4 * (1.0 + abs(anchor)), dtype=like.dtype, device=like.device)
 
 
-def _lbfgs(params, iterations: int) -> torch.optim.LBFGS:
-    return torch.optim.LBFGS(
-        params,
-        lr=1.0,
-        max_iter=iterations,
-        history_size=20,
-        tolerance_grad=1e-9,
-        tolerance_change=1e-12,
-        line_search_fn="strong_wolfe",
-    )
+def _lbfgs(params, iterations: int) -> LBFGS:
+    return LBFGS(params, max_iter=iterations, history_size=20, tolerance_grad=1e-9, tolerance_change=1e-12)
 
 
 def _snapshot(model: GPDM) -> dict[str, torch.Tensor]:

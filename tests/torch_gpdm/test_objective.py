@@ -9,6 +9,7 @@ Gradients: ``torch.autograd.gradcheck`` and central differences of the numpy ref
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ import torch
 from torch.func import functional_call
 
 from torch_gpdm import GPDM
+from torch_gpdm.objective import objective_and_gradients, supports_hand_gradients
 
 import reference_gpdm as ref
 
@@ -297,3 +299,78 @@ def test_numpy_input_is_float64(walk):
         assert model.neg_log_posterior().dtype == torch.float64
     float_list = [torch.tensor(walk["Y"][:60], dtype=torch.float32), torch.tensor(walk["Y"][60:], dtype=torch.float32)]
     assert GPDM(float_list, 2).X.dtype == torch.float32
+
+
+# ------------------------------------------------ hand-written gradients (the fit's closure)
+@pytest.mark.parametrize("dynamics, kernel", GRAD_CASES, ids=[f"in{d[0]}out{d[1]}k{k}" for d, k in GRAD_CASES])
+def test_hand_gradients_match_finite_differences_of_reference(dynamics, kernel):
+    """objective_and_gradients (no autograd) against the numpy reference: its value, and central
+    differences of it for every parameter, w included; the fixed amplitude gets zero."""
+    arrays = small_problem(dynamics, kernel, seed=2)
+    model = model_of(arrays)
+    balance = 2.5
+    value, grads = objective_and_gradients(model, balance, weights_gradient=True)
+    expected = ref.neg_log_posterior(arrays["Y"], arrays["X"], arrays["theta"], arrays["thetad"], arrays["w"],
+                                     arrays["segments"], arrays["model_type"], balance)
+    assert float(value) == pytest.approx(expected, rel=1e-12)
+
+    def f(X, lt, ltd, lw):
+        return ref.neg_log_posterior(arrays["Y"], X, np.exp(lt), np.exp(ltd), np.exp(lw), arrays["segments"],
+                                     arrays["model_type"], balance)
+
+    point = [arrays["X"].copy(), np.log(arrays["theta"]), np.log(arrays["thetad"]), np.log(arrays["w"])]
+    h = 1e-5
+    for which, name in enumerate(PARAM_NAMES):
+        numeric = np.zeros_like(point[which])
+        for idx in np.ndindex(point[which].shape):
+            up, down = [p.copy() for p in point], [p.copy() for p in point]
+            up[which][idx] += h
+            down[which][idx] -= h
+            numeric[idx] = (f(*up) - f(*down)) / (2 * h)
+        grad = grads[name].numpy()
+        if name == "obs_kernel.log_params":
+            assert grad[1] == 0.0  # the amplitude is fixed
+            numeric[1] = 0.0
+        np.testing.assert_allclose(grad, numeric, rtol=1e-5, atol=1e-6 * (1 + np.abs(numeric).max()), err_msg=name)
+
+
+@pytest.mark.parametrize("boxed", [False, True])
+def test_hand_gradients_match_autograd_beyond_the_clamp(walk, boxed):
+    """A hyperparameter beyond [1e-6, 1e6] on each kernel: the clamp passes no gradient, the boxed
+    prior is flat there; the hand-written value and gradients equal autograd's to round-off."""
+    arrays = _perturbed(walk, (0, 1), 5, seed=7)
+    arrays["theta"][0], arrays["thetad"][2] = 3e6, 2e-7  # obs gamma above, dynamics amp below
+    arrays["segments"] = np.array([[1.0, 61.0]])
+    model = model_of(arrays)
+    value = model.neg_log_posterior(1.0, boxed_priors=boxed)
+    value.backward()
+    hand_value, grads = objective_and_gradients(model, 1.0, boxed_priors=boxed, weights_gradient=True)
+    assert float(hand_value) == pytest.approx(float(value.detach()), rel=1e-13)
+    for name, param in model.named_parameters():
+        torch.testing.assert_close(grads[name], param.grad, rtol=1e-9, atol=1e-9 * float(param.grad.abs().max()))
+    assert grads["obs_kernel.log_params"][0] == (0.0 if boxed else 1.0)  # only the prior's slope, if not boxed
+
+
+def _walk_model(walk) -> GPDM:
+    d = walk
+    return GPDM.from_wang(d["Y"], d["X"], d["theta"], d["thetad"], d["w"], d["segments"], d["modelType"])
+
+
+def test_hand_objective_reproduces_published_value(walk):
+    model = _walk_model(walk)
+    value, _ = objective_and_gradients(model)
+    assert float(value) == pytest.approx(PUBLISHED, rel=1e-6)
+    assert float(value) == pytest.approx(float(model.neg_log_posterior().detach()), rel=1e-13)
+
+
+def test_hand_gradients_cover_only_the_plain_exact_model(walk):
+    model = _walk_model(walk)
+    assert supports_hand_gradients(model)
+    model.neg_log_posterior = lambda *args, **kwargs: torch.tensor(0.0)  # a test's or user's replacement
+    assert not supports_hand_gradients(model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the reference Y has constant columns
+        sparse = GPDM(walk["Y"], 3, center=False, inducing=40)
+    assert not supports_hand_gradients(sparse)
+    with pytest.raises(ValueError, match="exact GPDMs on one process"):
+        objective_and_gradients(sparse)

@@ -18,6 +18,7 @@ import torch
 
 from torch_gpdm import GPDM, GPDMNumericalError, JitterWarning, NotPositiveDefiniteError
 from torch_gpdm.datasets import load_amc, load_bat_csv
+from torch_gpdm.lbfgs import LBFGS
 from torch_gpdm.linalg import safe_cholesky
 from torch_gpdm.training import fit
 
@@ -296,7 +297,7 @@ def test_diverged_step_restores_last_finite_state(monkeypatch):
     model is back at the parameters of the last completed round."""
     model = _cycle_model()
     saved = {}
-    original_step = torch.optim.LBFGS.step
+    original_step = LBFGS.step
     steps = {"n": 0}
 
     def poisoned_step(self, closure):
@@ -310,7 +311,7 @@ def test_diverged_step_restores_last_finite_state(monkeypatch):
     def remember(round_index, objective):
         saved[round_index] = {k: v.detach().clone() for k, v in model.state_dict().items()}
 
-    monkeypatch.setattr(torch.optim.LBFGS, "step", poisoned_step)
+    monkeypatch.setattr(LBFGS, "step", poisoned_step)
     with pytest.raises(GPDMNumericalError, match="diverged.*restored.*(balance|fewer)"):
         fit(model, rounds=5, iterations=5, callback=remember)
     assert params_finite(model)
