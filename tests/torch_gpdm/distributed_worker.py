@@ -41,6 +41,8 @@ def main() -> int:
             fit(model, rounds=4)
         except DistributedError as error:
             print(f"clear error: {error}", file=sys.stderr)
+            # as the fit command does: leaving gloo's threads up at exit can abort the process
+            torch.distributed.destroy_process_group()
             return 5
     torch.distributed.destroy_process_group()
     return 0
