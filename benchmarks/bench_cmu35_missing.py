@@ -75,6 +75,14 @@ def main() -> None:
              rounds=result.history.rounds, evaluations=result.history.evaluations,
              seconds=round(time.perf_counter() - began, 1))
         standardised = (bench.test - mean) / sd
+        # The bound on what inferring latents from part of the columns can give: latents fitted
+        # to every column of the test frames, the hidden ones then read off the observation map.
+        every_column = reconstruct_missing(result.model, standardised, dynamics=False).mean.numpy()
+        for part, hidden in HIDDEN.items():
+            predicted = every_column[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
+            errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+            emit(NAME, method=label, latents="fitted to every column (a bound, not a result)", part=part,
+                 SC=round(errors["SC"], 3), RA=round(errors["RA"], 3))
         for part, hidden in HIDDEN.items():
             observed = standardised.copy()
             observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
