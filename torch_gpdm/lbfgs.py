@@ -134,7 +134,7 @@ class LBFGS:
             return first_value
         evaluations = 1
         x = self._flat_params()
-        for iteration in range(self.max_iter):
+        for _ in range(self.max_iter):
             if self._last_grad is not None:
                 self._remember(self._last_step, grad - self._last_grad)
             direction = self._direction(grad)
@@ -205,7 +205,7 @@ class LBFGS:
             t = next_t
         if bracket is None:
             return (*best, evaluations)
-        # zoom: bracket[0] is the low end (sufficient decrease, lowest value), bracket[1] the other
+        # zoom: bracket[0] is the low end (sufficient decrease, lowest value so far), bracket[1] the other
         near_end_before = False
         while evaluations < MAX_LINE_SEARCH:
             (t_lo, v_lo, g_lo, s_lo), (t_hi, v_hi, g_hi, s_hi) = bracket
@@ -232,14 +232,10 @@ class LBFGS:
             if value > value0 + ARMIJO * t * slope0 or value >= v_lo or not math.isfinite(value):
                 bracket[1] = (t, value, grad, slope)
                 continue
-            if value < best[1]:
-                best = (t, value, grad)
             if abs(slope) <= -CURVATURE * slope0:
                 return t, value, grad, evaluations
             if slope * (t_hi - t_lo) >= 0:
                 bracket[1] = bracket[0]
             bracket[0] = (t, value, grad, slope)
-        t_lo, v_lo, g_lo, _ = bracket[0]
-        if v_lo <= best[1]:
-            best = (t_lo, v_lo, g_lo)
-        return (*best, evaluations)
+        t_lo, v_lo, g_lo, _ = bracket[0]  # always the lowest sufficient-decrease point (or t = 0)
+        return t_lo, v_lo, g_lo, evaluations
