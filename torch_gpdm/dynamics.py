@@ -108,6 +108,23 @@ class DynamicsIndex:
         outputs = current - previous if spec.output == "velocity" else current
         return inputs, outputs
 
+    def add_pair_gradients(self, grad_latents: torch.Tensor, grad_inputs: torch.Tensor, grad_outputs: torch.Tensor,
+                           spec: DynamicsSpec, scale: float = 1.0) -> None:
+        """The adjoint of :meth:`pairs`: add ``scale`` times the gradients for ``U (Np, order*q)`` and
+        ``V (Np, q)`` onto the rows of ``X`` they were built from, in ``grad_latents (N, q)``."""
+        q = grad_outputs.shape[-1]
+        grad_latents.index_add_(0, self.current, scale * grad_outputs)
+        if spec.output == "velocity":
+            grad_latents.index_add_(0, self.previous, -scale * grad_outputs)
+        if spec.order == 1:
+            grad_latents.index_add_(0, self.previous, scale * grad_inputs)
+        elif spec.inputs == "stacked":  # u = [x_{t-1}, x_{t-2}]
+            grad_latents.index_add_(0, self.previous, scale * grad_inputs[:, :q])
+            grad_latents.index_add_(0, self.before, scale * grad_inputs[:, q:])
+        else:  # u = [x_{t-1}, x_{t-1} - x_{t-2}]
+            grad_latents.index_add_(0, self.previous, scale * (grad_inputs[:, :q] + grad_inputs[:, q:]))
+            grad_latents.index_add_(0, self.before, -scale * grad_inputs[:, q:])
+
 
 def resolve_balance(balance, data_dim: int, latent_dim: int) -> float:
     """``lambda`` from ``1.0``, ``"auto"`` (B-GPDM: ``D / q``) or any positive float."""

@@ -106,17 +106,7 @@ def objective_and_gradients(model: GPDM, balance=1.0, *, boxed_priors: bool = Fa
     first = X[index.starts]
     log_lik_dyn = -0.5 * q * n_pairs * LOG_2PI - data_x - 0.5 * n_seq * q * LOG_2PI - 0.5 * (first * first).sum()
     # d(-lambda L_dyn)/dX: the dynamics pairs' gradient back onto the rows they were built from
-    grad_x.index_add_(0, index.current, lam * grad_outputs)
-    if spec.output == "velocity":
-        grad_x.index_add_(0, index.previous, -lam * grad_outputs)
-    if spec.order == 1:
-        grad_x.index_add_(0, index.previous, lam * grad_inputs)
-    elif spec.inputs == "stacked":
-        grad_x.index_add_(0, index.previous, lam * grad_inputs[:, :q])
-        grad_x.index_add_(0, index.before, lam * grad_inputs[:, q:])
-    else:  # u = [x_{t-1}, x_{t-1} - x_{t-2}]
-        grad_x.index_add_(0, index.previous, lam * (grad_inputs[:, :q] + grad_inputs[:, q:]))
-        grad_x.index_add_(0, index.before, -lam * grad_inputs[:, q:])
+    index.add_pair_gradients(grad_x, grad_inputs, grad_outputs, spec, lam)
     grad_x.index_add_(0, index.starts, lam * first)
     if spec.order == 2:
         step = X[index.starts + 1] - first
