@@ -77,25 +77,31 @@ def _statistics(kernel, factor, inputs, targets, inducing) -> dict:
 
 
 class _WhitenedProducts(torch.autograd.Function):
-    """``(S S', S B)`` with ``S = L^-1 K`` for a lower factor ``L (M, M)``, ``K (M, N)``, ``B (N, C)``.
+    """``(P, R) = (S S', S B)`` with ``S = L^-1 K`` for a lower factor ``L (M, M)``, ``K (M, N)``, ``B (N, C)``.
 
     The stable route (a triangular solve, as GPflow's SGPR; forming ``K K'`` first loses the digits
-    that a near-singular ``K_MM`` needs, by cond(K_MM) ~ 1e10 for a fitted dynamics GP), with a
-    backward of three passes over ``(M, N)`` matrices where autograd takes four and keeps ``K``:
-    ``dS = (G + G') S + G_B B'``, ``dK = L^-T dS``, ``dL = -tril(dK S')``."""
+    that a near-singular ``K_MM`` needs, by cond(K_MM) ~ 1e10 for a fitted dynamics GP). The backward
+    costs one ``(M, M) x (M, N)`` product: with ``dS = (G + G') S + G_B B'``, the solve ``L^-T`` is
+    applied to the small factors first, ``dK = L^-T dS = E S + F B'`` with ``E = L^-T (G + G')`` and
+    ``F = L^-T G_B``, and ``dL = -tril(dK S') = -tril(E P + F R')`` from the outputs, with no pass over
+    ``N`` (the textbook order, ``dS`` then a solve then ``dK S'``, takes three such passes)."""
 
     @staticmethod
     def forward(ctx, factor, cross, targets):
         solved = torch.linalg.solve_triangular(factor, cross, upper=False)  # S (M, N)
-        ctx.save_for_backward(factor, solved, targets)
-        return solved @ solved.T, solved @ targets
+        products, projected = solved @ solved.T, solved @ targets
+        ctx.save_for_backward(factor, solved, targets, products, projected)
+        return products, projected
 
     @staticmethod
     def backward(ctx, grad_products, grad_projected):
-        factor, solved, targets = ctx.saved_tensors
-        grad_solved = (grad_products + grad_products.T) @ solved + grad_projected @ targets.T
-        grad_cross = torch.linalg.solve_triangular(factor.T, grad_solved, upper=True)
-        grad_factor = -torch.tril(grad_cross @ solved.T) if ctx.needs_input_grad[0] else None
+        factor, solved, targets, products, projected = ctx.saved_tensors
+        left = torch.linalg.solve_triangular(factor.T, grad_products + grad_products.T, upper=True)  # E (M, M)
+        left_targets = torch.linalg.solve_triangular(factor.T, grad_projected, upper=True)  # F (M, C)
+        grad_cross = torch.addmm(left @ solved, left_targets, targets.T)
+        grad_factor = None
+        if ctx.needs_input_grad[0]:
+            grad_factor = -torch.tril(torch.addmm(left @ products, left_targets, projected.T))
         grad_targets = solved.T @ grad_projected if ctx.needs_input_grad[2] else None
         return grad_factor, grad_cross, grad_targets
 
