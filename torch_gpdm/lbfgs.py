@@ -62,6 +62,8 @@ class LBFGS:
         self._last_step: torch.Tensor | None = None
         self._last_grad: torch.Tensor | None = None
         self.iterations = 0
+        #: the objective at the parameters :meth:`step` left (``None`` before the first step)
+        self.value: float | None = None
 
     # ------------------------------------------------------------- flat views
     def _flat_params(self) -> torch.Tensor:
@@ -129,7 +131,7 @@ class LBFGS:
     def step(self, closure: Callable) -> float:
         """Up to ``max_iter`` iterations from the current point; returns the objective there first."""
         value, grad = self._evaluate(closure)
-        first_value = value
+        first_value = self.value = value
         if float(grad.abs().max()) <= self.tolerance_grad:
             return first_value
         evaluations = 1
@@ -167,6 +169,7 @@ class LBFGS:
                     or float(step.abs().max()) <= self.tolerance_change
                     or abs(value - previous_value) < self.tolerance_change):
                 break
+        self.value = value
         return first_value
 
     def _line_search(self, closure, x, direction, t, value0, grad0, slope0):

@@ -167,6 +167,16 @@ def _objective_or_nan(model: GPDM, balance: float) -> float:
         return math.nan
 
 
+def _round_objective(model: GPDM, balance: float, last: LBFGS, clean: bool) -> float:
+    """The objective after a round. The last optimiser's value is it when the round rejected no
+    evaluation (a penalty could be that value): the closure's boxed objective at the point the
+    parameters were left at, where the clamp and the box, flat outside, change nothing, and inside
+    the box the boxed objective is the objective. Saves an evaluation per round."""
+    if clean and last.value is not None and math.isfinite(last.value):
+        return last.value
+    return _objective_or_nan(model, balance)
+
+
 def _all_finite(model: GPDM) -> bool:
     return all(torch.isfinite(p).all() for p in model.parameters())
 
@@ -243,12 +253,14 @@ def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, t
         for round_index in bar:
             if update_w and round_index > 0:
                 model.update_w()
+            failures_before = history.failed_evaluations
             for optimiser, closure in zip(optimisers, closures):
                 optimiser.step(closure)
                 # The boxed objective is flat outside [1e-6, 1e6]: clamping changes nothing.
                 model.obs_kernel.project_to_box()
                 model.dyn_kernel.project_to_box()
-            previous, current = current, _objective_or_nan(model, lam)
+            previous, current = current, _round_objective(model, lam, optimisers[-1],
+                                                          history.failed_evaluations == failures_before)
             if not (_all_finite(model) and math.isfinite(current)):
                 model.load_state_dict({**model.state_dict(), **good})
                 raise GPDMNumericalError(

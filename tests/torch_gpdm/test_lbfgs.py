@@ -131,3 +131,14 @@ def test_a_misleading_history_falls_back_to_steepest_descent():
     start = float(function(z))
     optimiser.step(_closure([z], function))
     assert float(function(z)) < start - 0.5
+
+
+def test_value_is_the_objective_where_a_step_leaves_the_parameters():
+    x = torch.tensor([-1.2, 1.0], dtype=torch.float64, requires_grad=True)
+    optimiser = LBFGS([x], max_iter=7)
+    assert optimiser.value is None
+    closure = _closure([x], _rosenbrock)
+    for _ in range(3):
+        first = optimiser.step(closure)
+        assert optimiser.value <= first
+        assert optimiser.value == float(_rosenbrock(x.detach()))

@@ -128,6 +128,29 @@ def test_fit_without_w_updates_keeps_w():
     assert model.log_w.requires_grad  # restored after the fit
 
 
+@pytest.mark.parametrize("case", ["exact", "sparse", "beta at the box", "alternating"])
+def test_each_rounds_objective_is_the_models_objective(case):
+    """The objective recorded after a round (taken from the optimiser's last value when the round
+    rejected nothing) is the model's objective there, re-evaluated independently (the numpy
+    reference for exact models), including when a hyperparameter is held at the box's edge."""
+    model = _cycle_model(inducing=12 if case == "sparse" else None)
+    if case == "beta at the box":
+        with torch.no_grad():
+            model.obs_kernel.log_params[2] = math.log(1e6) + 1.0  # beyond the box: projected onto its edge
+    recorded = []
+
+    def callback(round_index, objective):
+        again = reference_objective(model) if case != "sparse" else float(model.neg_log_posterior().detach())
+        recorded.append((objective, again))
+
+    fit(model, rounds=6, iterations=5, schedule="alternating" if case == "alternating" else "joint", callback=callback)
+    assert len(recorded) >= 2
+    for objective, again in recorded:
+        assert objective == pytest.approx(again, rel=1e-10)
+    if case == "beta at the box":
+        assert float(model.obs_kernel.log_params[2]) <= math.log(1e6)
+
+
 def test_fit_rejects_bad_options():
     sequences, _, _ = ref.circle_cycle(4, lengths=(30,), D=6)
     model = GPDM(sequences, 2)
@@ -245,9 +268,9 @@ def test_duplicate_frames_and_near_zero_noise(dtype):
             assert issubclass(w.category, JitterWarning), w
 
 
-def _cycle_model(seed=5):
+def _cycle_model(seed=5, inducing=None):
     sequences, _, _ = ref.circle_cycle(seed, lengths=(50,), D=6)
-    return GPDM(sequences, 2)
+    return GPDM(sequences, 2, inducing=inducing)
 
 
 def _corrupt_every(monkeypatch, model, period: int, corrupt) -> None:
