@@ -61,6 +61,8 @@ class LBFGS:
         self._gamma = 1.0  # initial inverse-Hessian scale s'y / y'y
         self._last_step: torch.Tensor | None = None
         self._last_grad: torch.Tensor | None = None
+        self._params_at: float | None = None  # the step length the line search last set the parameters to
+        self._eye: torch.Tensor | None = None
         self.iterations = 0
         #: the objective at the parameters :meth:`step` left (``None`` before the first step)
         self.value: float | None = None
@@ -97,7 +99,9 @@ class LBFGS:
         steps, changes = torch.stack(self._steps_s), torch.stack(self._steps_y)  # (m, n)
         rho = torch.tensor(self._rho, dtype=grad.dtype, device=grad.device).unsqueeze(1)  # (m, 1)
         products = steps @ changes.T  # R_ij = s_i . y_j
-        eye = torch.eye(len(self._rho), dtype=grad.dtype, device=grad.device)
+        if self._eye is None or self._eye.shape[0] != len(self._rho) or self._eye.dtype != grad.dtype:
+            self._eye = torch.eye(len(self._rho), dtype=grad.dtype, device=grad.device)
+        eye = self._eye
         alphas = torch.linalg.solve_triangular(eye + rho * products.triu(1), rho * (steps @ q).unsqueeze(1),
                                                upper=True)
         r0 = (q - changes.T @ alphas.squeeze(1)).mul_(self._gamma)
@@ -162,7 +166,8 @@ class LBFGS:
                 evaluations += used
             step = direction * t
             x = x + step
-            self._set_params(x)
+            if t != self._params_at:  # else the line search's last evaluation left them at x already
+                self._set_params(x)
             self._last_step, self._last_grad = step, grad
             grad = new_grad
             if (evaluations >= self.max_evaluations or float(grad.abs().max()) <= self.tolerance_grad
@@ -178,10 +183,9 @@ class LBFGS:
         Brackets by extrapolation, then zooms by safeguarded cubic interpolation; if the
         evaluations run out it returns the best sufficient-decrease point found (``t = 0``, no move,
         if there is none)."""
-        scale = float(direction.abs().max())
-
         def at(step_length):
             self._set_params(x + step_length * direction)
+            self._params_at = step_length
             v, g = self._evaluate(closure)
             return v, g, float(g.dot(direction))
 
@@ -209,6 +213,7 @@ class LBFGS:
         if bracket is None:
             return (*best, evaluations)
         # zoom: bracket[0] is the low end (sufficient decrease, lowest value so far), bracket[1] the other
+        scale = float(direction.abs().max())
         near_end_before = False
         while evaluations < MAX_LINE_SEARCH:
             (t_lo, v_lo, g_lo, s_lo), (t_hi, v_hi, g_hi, s_hi) = bracket
