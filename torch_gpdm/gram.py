@@ -10,6 +10,9 @@ kernel of :mod:`torch_gpdm.kernels` is this formula with parts left out (``None`
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import torch
 
 from .linalg import safe_cholesky
@@ -95,16 +98,45 @@ class _Gram(torch.autograd.Function):
         return _backward(symmetric, ctx.needs_input_grad, *ctx.saved_tensors)
 
 
-def _data_term_forward(inputs, lin, gamma, amp, noise, targets, what):
-    """Value of the data term and what its gradient needs: ``rbf``, ``left`` and the factor ``L``.
-    ``tr(B' K^-1 B) = |L^-1 B|^2``: one triangular solve, half a ``cholesky_solve``."""
-    gram, rbf, left = _forward(inputs, lin, gamma, amp, noise)
-    factor = safe_cholesky(gram, what=what)
-    del gram
+def _factor(gram: torch.Tensor, what: str) -> tuple[torch.Tensor, float]:
+    """Lower Cholesky factor of ``gram`` and ``logdet gram``. NaN or inf in the matrix or its factor
+    shows in the log-determinant: that check is free, where safe_cholesky's own costs four
+    operations (a quarter of a data term's at N ~ 100)."""
+    factor, info = torch.linalg.cholesky_ex(gram)
+    logdet = 2.0 * float(torch.log(factor.diagonal()).sum())
+    if int(info) != 0 or not math.isfinite(logdet):
+        factor = safe_cholesky(gram, what=what)  # jitter with a warning, or a clear error
+        logdet = 2.0 * float(torch.log(factor.diagonal()).sum())
+    return factor, logdet
+
+
+def _data_term_value(factor: torch.Tensor, logdet: float, targets: torch.Tensor) -> float:
+    """``0.5 C logdet K + 0.5 tr(B' K^-1 B)``, with ``tr(B' K^-1 B) = |L^-1 B|^2``: one triangular
+    solve, half a ``cholesky_solve``."""
     whitened = torch.linalg.solve_triangular(factor, targets, upper=False)
-    logdet = 2.0 * torch.log(factor.diagonal()).sum()
-    value = 0.5 * targets.shape[-1] * logdet + 0.5 * (whitened * whitened).sum()
-    return value, rbf, left, factor
+    return 0.5 * targets.shape[-1] * logdet + 0.5 * float((whitened * whitened).sum())
+
+
+def _gram_gradient(scale: float, inverse: torch.Tensor, targets: torch.Tensor,
+                   keep_inverse: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """``dK`` of ``scale`` times the data term, and ``A = K^-1 B``.
+
+    ``dK = 0.5 * g * (C K^-1 - A A')``, written over ``inverse`` in one pass (over a copy with
+    ``keep_inverse``: an out-of-place ``addmm`` costs more here, and on ``cholesky_inverse``'s
+    column-major result rounds differently). A from K^-1 is as accurate as the K^-1 term beside
+    it, and a product instead of two triangular solves."""
+    alpha = inverse @ targets
+    grad_gram = inverse.clone() if keep_inverse else inverse
+    grad_gram.addmm_(alpha, alpha.T, beta=0.5 * scale * alpha.shape[-1], alpha=-0.5 * scale)
+    return grad_gram, alpha
+
+
+def _data_term_forward(inputs, lin, gamma, amp, noise, targets, what):
+    """Value of the data term (a float) and what its gradient needs: ``rbf``, ``left`` and the factor ``L``."""
+    gram, rbf, left = _forward(inputs, lin, gamma, amp, noise)
+    factor, logdet = _factor(gram, what)
+    del gram
+    return _data_term_value(factor, logdet, targets), rbf, left, factor
 
 
 def _data_term_backward(scale, needs, inputs, lin, gamma, amp, rbf, left, factor, targets):
@@ -112,11 +144,7 @@ def _data_term_backward(scale, needs, inputs, lin, gamma, amp, rbf, left, factor
     ``K^-1 B`` (the gradient for the targets, unscaled)."""
     if not any(needs):
         return (None,) * 5, torch.cholesky_solve(targets, factor)
-    # dK = 0.5 * g * (C K^-1 - A A') with A = K^-1 B, written over K^-1 in one pass. A from K^-1 is
-    # as accurate as the K^-1 term beside it, and a product instead of two triangular solves.
-    inverse = torch.cholesky_inverse(factor)
-    alpha = inverse @ targets
-    grad_gram = inverse.addmm_(alpha, alpha.T, beta=0.5 * scale * alpha.shape[-1], alpha=-0.5 * scale)
+    grad_gram, alpha = _gram_gradient(scale, torch.cholesky_inverse(factor), targets)
     return _backward(grad_gram, needs, inputs, lin, gamma, amp, rbf, left), alpha
 
 
@@ -125,7 +153,7 @@ class _DataTerm(torch.autograd.Function):
     def forward(ctx, inputs, lin, gamma, amp, noise, targets, what):
         value, rbf, left, factor = _data_term_forward(inputs, lin, gamma, amp, noise, targets, what)
         ctx.save_for_backward(inputs, lin, gamma, amp, rbf, left, factor, targets)
-        return value
+        return factor.new_tensor(value)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -161,18 +189,47 @@ def gp_data_term(inputs, targets, *, lin=None, gamma=None, amp=None, noise, what
     return _DataTerm.apply(inputs, lin, gamma, amp, noise, targets, what)
 
 
+class FactoredGram(NamedTuple):
+    """A training Gram matrix ``K (N, N)`` built and factored: all its data term needs, for any
+    targets (:func:`factor_gram`)."""
+
+    rbf: torch.Tensor | None  # exp(-gamma/2 |u_i - u_j|^2) (N, N); None without an RBF part
+    left: torch.Tensor | None  # the exponent's left factor (N, d+2)
+    factor: torch.Tensor  # lower Cholesky factor L (N, N)
+    logdet: float  # ln det K
+    inverse: torch.Tensor  # K^-1 (N, N)
+
+
 @torch.no_grad()
-def gp_data_term_and_gradients(inputs, targets, *, lin=None, gamma=None, amp=None, noise, what="kernel matrix"):
+def factor_gram(inputs, *, lin=None, gamma=None, amp=None, noise, what="kernel matrix") -> FactoredGram:
+    """The Gram matrix of ``inputs (N, d)`` (see :func:`gram_matrix`; the parts are floats or
+    scalar tensors) built, factored (jitter with a warning if needed) and inverted."""
+    _check_parts(lin, gamma, amp)
+    gram, rbf, left = _forward(inputs, lin, gamma, amp, noise)
+    factor, logdet = _factor(gram, what)
+    return FactoredGram(rbf, left, factor, logdet, torch.cholesky_inverse(factor))
+
+
+@torch.no_grad()
+def gp_data_term_and_gradients(inputs, targets, *, lin=None, gamma=None, amp=None, noise, what="kernel matrix",
+                               factored: FactoredGram | None = None):
     """:func:`gp_data_term` and its gradients, without an autograd graph (a fit's hand-written
     closure, :mod:`torch_gpdm.objective`).
 
+    Args:
+        factored: this Gram matrix already built and factored by :func:`factor_gram` (at the same
+            inputs and parameters): an evaluation that differs from the last only in the targets
+            reuses it, and gets the same numbers.
+
     Returns:
-        ``(value, grads, grad_targets)``: the scalar term, the gradients for ``(inputs (N, d), lin,
-        gamma, amp, noise)`` (``None`` for a part left out) and ``K^-1 B (N, C)``, the gradient
-        for the targets.
+        ``(value, grads, grad_targets, factored)``: the term (a float), the gradients for ``(inputs
+        (N, d), lin, gamma, amp, noise)`` (``None`` for a part left out), ``K^-1 B (N, C)`` (the
+        gradient for the targets) and the :class:`FactoredGram` used.
     """
-    _check_parts(lin, gamma, amp)
+    if factored is None:
+        factored = factor_gram(inputs, lin=lin, gamma=gamma, amp=amp, noise=noise, what=what)
     needs = (True, lin is not None, gamma is not None, amp is not None, True)
-    value, rbf, left, factor = _data_term_forward(inputs, lin, gamma, amp, noise, targets, what)
-    grads, alpha = _data_term_backward(1.0, needs, inputs, lin, gamma, amp, rbf, left, factor, targets)
-    return value, grads, alpha
+    value = _data_term_value(factored.factor, factored.logdet, targets)
+    grad_gram, alpha = _gram_gradient(1.0, factored.inverse, targets, keep_inverse=True)
+    grads = _backward(grad_gram, needs, inputs, lin, gamma, amp, factored.rbf, factored.left)
+    return value, grads, alpha, factored

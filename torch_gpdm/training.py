@@ -30,7 +30,7 @@ from .distributed import sync_gradients
 from .dynamics import resolve_balance
 from .errors import GPDMNumericalError
 from .lbfgs import LBFGS
-from .objective import objective_and_gradients, supports_hand_gradients
+from .objective import EvaluationCache, objective_and_gradients, supports_hand_gradients
 
 if TYPE_CHECKING:  # annotations only: the model imports this module, not the reverse
     from .model import GPDM
@@ -116,39 +116,40 @@ class _Objective:
         # the same values, without autograd's per-operation cost that dominates small fits.
         names = {id(p): name for name, p in model.named_parameters()}
         self.by_hand = [names[id(p)] for p in params] if supports_hand_gradients(model) else None
+        self.cache = EvaluationCache()
 
-    def _evaluate(self) -> torch.Tensor:
+    def _evaluate(self) -> float:
         if self.by_hand is not None:
             value, grads = objective_and_gradients(self.model, self.balance, boxed_priors=True,
-                                                   weights_gradient="log_w" in self.by_hand)
+                                                   weights_gradient="log_w" in self.by_hand, cache=self.cache)
             for p, name in zip(self.params, self.by_hand):
                 p.grad = grads[name]
-            return value
+            return float(value)
         value = self.model.neg_log_posterior(self.balance, boxed_priors=True)
         if torch.isfinite(value):  # the same value on every rank of a data-parallel fit
             value.backward()
             if getattr(self.model, "shard", None) is not None:
                 sync_gradients(self.params)
-        return value
+        return float(value.detach())
 
-    def __call__(self) -> torch.Tensor:
+    def __call__(self) -> float:
         for p in self.params:
             p.grad = None
         self.history.evaluations += 1
         try:
             value = self._evaluate()
-            if torch.isfinite(value):
-                if all(p.grad is None or torch.isfinite(p.grad).all() for p in self.params):
-                    self.best = min(self.best, value.detach().item())
-                    return value.detach()
+            # A sum is finite only where every entry is (one that overflows is rejected too): one
+            # operation per gradient instead of five.
+            if math.isfinite(value) and all(p.grad is None or math.isfinite(float(p.grad.sum())) for p in self.params):
+                self.best = min(self.best, value)
+                return value
         except GPDMNumericalError:
             pass
         self.history.failed_evaluations += 1
         for p in self.params:
             p.grad = torch.zeros_like(p)
         anchor = self.best if math.isfinite(self.best) else 0.0
-        like = self.params[0]
-        return torch.tensor(anchor + 1e4 * (1.0 + abs(anchor)), dtype=like.dtype, device=like.device)
+        return anchor + 1e4 * (1.0 + abs(anchor))
 
 
 def _lbfgs(params, iterations: int) -> LBFGS:

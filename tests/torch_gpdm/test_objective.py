@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import math
 import warnings
+from unittest import mock
 
 import numpy as np
 import pytest
 import torch
 from torch.func import functional_call
 
-from torch_gpdm import GPDM
-from torch_gpdm.objective import objective_and_gradients, supports_hand_gradients
+from torch_gpdm import GPDM, JitterWarning, NotPositiveDefiniteError
+from torch_gpdm.objective import EvaluationCache, objective_and_gradients, supports_hand_gradients
 
 import reference_gpdm as ref
 
@@ -374,3 +375,58 @@ def test_hand_gradients_cover_only_the_plain_exact_model(walk):
     assert not supports_hand_gradients(sparse)
     with pytest.raises(ValueError, match="exact GPDMs on one process"):
         objective_and_gradients(sparse)
+
+
+def test_cached_evaluation_is_the_fresh_one(walk):
+    """An EvaluationCache reuses the observation kernel's factors and the dynamics term where the
+    latents and the kernel parameters are unchanged (a fit's evaluation after setting w): the
+    numbers are bit for bit those of a fresh evaluation, the value is the numpy reference's, and
+    only the kernels that changed are factored and inverted again."""
+    model = _walk_model(walk)
+    cache = EvaluationCache()
+
+    def check(expected_inversions):
+        with mock.patch.object(torch, "cholesky_inverse", wraps=torch.cholesky_inverse) as inversions:
+            value, grads = objective_and_gradients(model, 1.0, boxed_priors=True, cache=cache)
+        assert inversions.call_count == expected_inversions
+        fresh_value, fresh_grads = objective_and_gradients(model, 1.0, boxed_priors=True)
+        assert float(value) == float(fresh_value)
+        for name, grad in fresh_grads.items():
+            assert torch.equal(grads[name], grad), name
+        arrays = model.to_wang()
+        expected = ref.neg_log_posterior(arrays["Y"], arrays["X"], arrays["theta"][0], arrays["thetad"][0],
+                                         arrays["w"][:, 0], arrays["segments"], arrays["model_type"])
+        assert float(value) == pytest.approx(expected, rel=1e-12)
+
+    check(2)  # nothing cached yet
+    with torch.no_grad():
+        model.log_w.add_(0.05)
+    check(0)  # only w changed: both kernels reused
+    with torch.no_grad():
+        model.dyn_kernel.log_params[0] += 0.1
+    check(1)  # the dynamics kernel again, the observation kernel reused
+    with torch.no_grad():
+        model.X[5, 1] += 1e-3
+    check(2)  # new latents: both again
+
+
+def test_hand_objective_jitters_a_singular_kernel_and_names_nan():
+    """Four copies of each frame and near-zero noise in float32: both kernels need jitter, with a
+    JitterWarning naming each, and the value is autograd's; NaN latents raise, naming NaN."""
+    rng = np.random.default_rng(0)
+    X = np.repeat(rng.standard_normal((10, 2)), 4, axis=0)
+    Y = np.tanh(X @ rng.standard_normal((2, 6)))
+    model = GPDM(torch.tensor(Y, dtype=torch.float32), 2, X=torch.tensor(X, dtype=torch.float32),
+                 theta=[1.0, 30.0, 1e6], thetad=[0.9, 1.0, 30.0, 1e6])
+    with pytest.warns(JitterWarning) as caught:
+        value, _ = objective_and_gradients(model)
+    messages = " ".join(str(w.message) for w in caught)
+    assert "observation kernel K_Y" in messages and "dynamics kernel K_X" in messages
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", JitterWarning)
+        expected = float(model.neg_log_posterior().detach())
+    assert math.isfinite(float(value)) and float(value) == pytest.approx(expected, rel=1e-5)
+    with torch.no_grad():
+        model.X[3, 0] = float("nan")
+    with pytest.raises(NotPositiveDefiniteError, match="NaN"):
+        objective_and_gradients(model)
