@@ -56,7 +56,7 @@ class EvaluationCache:
         self.obs_params: list[float] | None = None
         self.obs: FactoredGram | None = None
         self.dyn_key: tuple | None = None  # (log_params, balance, boxed)
-        self.dyn: tuple | None = None  # _kernel_term's result for the dynamics kernel
+        self.dyn: tuple | None = None  # _kernel_term's value and gradients for the dynamics kernel
 
 
 def _kernel_term(kernel, log_params: list[float], inputs, targets, weight: float, boxed: bool, what: str,
@@ -117,6 +117,8 @@ def objective_and_gradients(model: GPDM, balance=1.0, *, boxed_priors: bool = Fa
     targets_y = Y * w
     obs_params = model.obs_kernel.log_params.tolist()
     reuse = cache.obs if same_latents and obs_params == cache.obs_params else None
+    if cache is not None and reuse is None:
+        cache.obs = None  # freed before its successor is built, so that the cache adds nothing to the peak
     data_y, grad_x, alpha_y, grad_obs, obs_neg_log_prior, factored = _kernel_term(
         model.obs_kernel, obs_params, X, targets_y, 1.0, boxed_priors, "observation kernel K_Y", reuse)
     log_lik_y = -0.5 * d * n * LOG_2PI - data_y + n * float(log_w.sum()) - obs_neg_log_prior
@@ -128,10 +130,12 @@ def objective_and_gradients(model: GPDM, balance=1.0, *, boxed_priors: bool = Fa
     if same_latents and dyn_key == cache.dyn_key:
         dynamics = cache.dyn
     else:
+        if cache is not None:
+            cache.dyn = None
         inputs, outputs = index.pairs(X, spec)
         dynamics = _kernel_term(model.dyn_kernel, dyn_key[0], inputs, outputs, lam, boxed_priors,
-                                "dynamics kernel K_X")
-    data_x, grad_inputs, grad_outputs, grad_dyn, dyn_neg_log_prior, _ = dynamics
+                                "dynamics kernel K_X")[:5]  # its (N, N) factors are not needed again
+    data_x, grad_inputs, grad_outputs, grad_dyn, dyn_neg_log_prior = dynamics
     if cache is not None:
         if not same_latents:
             cache.latents = X.detach().clone()

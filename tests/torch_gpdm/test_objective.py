@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import warnings
+import weakref
 from unittest import mock
 
 import numpy as np
@@ -384,11 +385,23 @@ def test_cached_evaluation_is_the_fresh_one(walk):
     only the kernels that changed are factored and inverted again."""
     model = _walk_model(walk)
     cache = EvaluationCache()
+    inverse = torch.cholesky_inverse
 
     def check(expected_inversions):
-        with mock.patch.object(torch, "cholesky_inverse", wraps=torch.cholesky_inverse) as inversions:
+        # Where the observation kernel is built again (its inversion comes first), the cached one is
+        # released before: the cache adds nothing to an evaluation's peak memory.
+        previous = weakref.ref(cache.obs.inverse) if cache.obs is not None else (lambda: None)
+        old_one_held = []
+
+        def invert(factor):
+            old_one_held.append(previous() is not None)
+            return inverse(factor)
+
+        with mock.patch.object(torch, "cholesky_inverse", side_effect=invert):
             value, grads = objective_and_gradients(model, 1.0, boxed_priors=True, cache=cache)
-        assert inversions.call_count == expected_inversions
+        assert len(old_one_held) == expected_inversions
+        if expected_inversions == 2:
+            assert not old_one_held[0]
         fresh_value, fresh_grads = objective_and_gradients(model, 1.0, boxed_priors=True)
         assert float(value) == float(fresh_value)
         for name, grad in fresh_grads.items():
