@@ -1,14 +1,23 @@
 """Exact vs sparse GPDM as the data grow: seconds per objective + gradient, peak memory, time to converge.
 
 Data: synthetic bat flights (``synthetic_bat_flight``, 1000 frames each, a new seed per flight)
-concatenated to N frames, and on request the real data (every Cynopterus trial at full rate from
-``../shared/data``, joint angles of the shoulder/elbow/wrist markers as markers). Each configuration
-runs in its own process, so that its peak resident memory (``ru_maxrss``) is its own. Prints one JSON
-line per configuration.
+concatenated to N frames, or with ``--real`` the real data in ``../shared/data``:
+
+* ``cynopterus``: every Cynopterus trial at its full rate (about 1000 fps), the markers all six trials
+  have on the wing's arm chain and the back (shoulder, elbow, wrist, fifth digit tip, lumbar),
+  relative to the sternum marker and divided by their overall standard deviation; gaps of up to 10
+  frames interpolated, the complete runs of at least 20 frames kept;
+* ``cmu35``: the CMU-35 benchmark's 31 training sequences (2613 x 59), standardised as the benchmark
+  does (``docs/cmu35-missing-data.md``).
+
+Each configuration runs in its own process, so that its peak resident memory (``ru_maxrss``) is its
+own. Prints one JSON line per configuration.
 
     python benchmarks/bench_scaling.py                          # per-evaluation table, N = 2k..40k
     python benchmarks/bench_scaling.py --converge 20000 --inducing 200   # a fit to convergence
     python benchmarks/bench_scaling.py --held-out 2000 --inducing 200    # sparse vs exact on unseen frames
+    python benchmarks/bench_scaling.py --real cmu35             # real data: per evaluation, exact and sparse
+    python benchmarks/bench_scaling.py --real cmu35 --fit [--exact]      # real data: a fit to convergence
 """
 
 from __future__ import annotations
@@ -26,13 +35,16 @@ import numpy as np
 import torch
 
 from torch_gpdm import GPDM, fit
-from torch_gpdm.datasets import synthetic_bat_flight
+from torch_gpdm.datasets import load_bat_csv, load_cmu35, synthetic_bat_flight
 
-from _common import emit
+from _common import SHARED_DATA, emit, require
 
 NAME = "scaling"
 FLIGHT = 1000
 EXACT_LIMIT = 5000  # beyond it the exact model's (N, N) matrices take several GB here
+REAL = ("cynopterus", "cmu35")
+#: the markers every Cynopterus trial has on the arm chain and the back, and the sternum they are taken from
+CYNOPTERUS_MARKERS, CYNOPTERUS_ORIGIN = ["shdR", "elbR", "wstR", "t5R", "lmb"], "str"
 
 
 def flights(n_frames: int, seed: int = 0) -> list[np.ndarray]:
@@ -41,28 +53,54 @@ def flights(n_frames: int, seed: int = 0) -> list[np.ndarray]:
     return [np.asarray(synthetic_bat_flight(size, seed=seed + i).sequences[0]) for i, size in enumerate(sizes)]
 
 
+def real_sequences(name: str) -> list[np.ndarray]:
+    """The real data set ``name`` (one of ``REAL``, see the module docstring) as ``(T_i, D)`` sequences."""
+    if name == "cmu35":
+        bench = load_cmu35(require(SHARED_DATA / "cmu_mocap_walk" / "cmu35WalkJog.mat").parent)
+        mean, sd = bench.mean, bench.sd
+        return [(s - mean) / sd for s in bench.train]
+    folder = require(SHARED_DATA / "bat_brown_aeml_kinematics")
+    sequences = []
+    for path in sorted(folder.glob("BatData_Riskin_Cynopterus_*.csv")):
+        motion = load_bat_csv(path, markers=CYNOPTERUS_MARKERS + [CYNOPTERUS_ORIGIN], gaps="interpolate")
+        for run in motion.sequences:
+            xyz = run.reshape(len(run), -1, 3)
+            sequences.append((xyz[:, :-1] - xyz[:, -1:]).reshape(len(run), -1))
+    scale = np.vstack(sequences).std()
+    return [s / scale for s in sequences]
+
+
+def data_for(args) -> tuple[str, list[np.ndarray]]:
+    """``(label, sequences)``: the real data set of ``--real``, else synthetic flights of ``frames`` frames."""
+    if args.real:
+        return args.real, real_sequences(args.real)
+    n_frames = args.converge or args.frames[0]
+    return "synthetic", flights(n_frames)
+
+
 def peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def one_evaluation(n_frames: int, inducing: int | None) -> dict:
+def one_evaluation(label: str, sequences: list[np.ndarray], inducing: int | None) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        model = GPDM(flights(n_frames), 3, inducing=inducing)
+        model = GPDM(sequences, 3, inducing=inducing)
     times = []
     for _ in range(3):
         model.zero_grad()
         start = time.perf_counter()
         model.neg_log_posterior().backward()
         times.append(time.perf_counter() - start)
-    return {"frames": n_frames, "inducing": inducing, "seconds_per_evaluation": round(statistics.median(times), 4),
+    return {"data": label, "frames": model.n_frames, "sequences": len(sequences), "channels": model.data_dim,
+            "inducing": inducing, "seconds_per_evaluation": round(statistics.median(times), 4),
             "peak_rss_mb": round(peak_mb(), 1)}
 
 
-def converge(n_frames: int, inducing: int | None, rounds: int, tol: float) -> dict:
+def converge(label: str, sequences: list[np.ndarray], inducing: int | None, rounds: int, tol: float) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        model = GPDM(flights(n_frames), 3, inducing=inducing)
+        model = GPDM(sequences, 3, inducing=inducing)
         start = time.perf_counter()
 
         def progress(round_index, objective):  # to stderr, so that a long run shows where it is
@@ -70,7 +108,8 @@ def converge(n_frames: int, inducing: int | None, rounds: int, tol: float) -> di
                   flush=True)
 
         history = fit(model, rounds=rounds, tol=tol, callback=progress).history
-    return {"frames": n_frames, "inducing": inducing, "fit_seconds": round(time.perf_counter() - start, 1),
+    return {"data": label, "frames": model.n_frames, "inducing": inducing,
+            "fit_seconds": round(time.perf_counter() - start, 1),
             "rounds": history.rounds, "evaluations": history.evaluations, "converged": history.converged,
             "tol": tol, "objective": [round(history.objective[0], 2), round(history.final_objective, 2)],
             "peak_rss_mb": round(peak_mb(), 1)}
@@ -105,12 +144,12 @@ def held_out(n_frames: int, inducing: int, rounds: int) -> dict:
 def _child(args) -> None:
     torch.set_default_dtype(torch.float64)
     inducing = None if args.exact else args.inducing
-    if args.converge:
-        record = converge(args.converge, inducing, args.rounds, args.tol)
-    elif args.held_out:
+    if args.held_out:
         record = held_out(args.held_out, args.inducing, args.rounds)
+    elif args.converge or args.fit:
+        record = converge(*data_for(args), inducing, args.rounds, args.tol)
     else:
-        record = one_evaluation(args.frames[0], inducing)
+        record = one_evaluation(*data_for(args), inducing)
     print(json.dumps(record), flush=True)
 
 
@@ -118,19 +157,29 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, nargs="+", default=[2000, 5000, 10000, 20000, 40000])
     parser.add_argument("--inducing", type=int, default=200)
-    parser.add_argument("--exact", action="store_true", help="with --converge: the exact model")
+    parser.add_argument("--exact", action="store_true", help="with --converge or --fit: the exact model")
     parser.add_argument("--converge", type=int, help="fit this many frames to convergence instead")
+    parser.add_argument("--real", choices=REAL, help="the real data set instead of synthetic flights")
+    parser.add_argument("--fit", action="store_true", help="with --real: fit to convergence instead")
     parser.add_argument("--held-out", type=int, help="compare sparse and exact on a new flight after fitting this many")
     parser.add_argument("--rounds", type=int, default=100)
     parser.add_argument("--tol", type=float, default=1e-6)
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.fit and not args.real:
+        parser.error("--fit goes with --real (synthetic flights: --converge N)")
+    if args.real and (args.converge or args.held_out):
+        parser.error("--real takes --fit, not --converge or --held-out")
     if args.child:
         _child(args)
         return
     common = ["--inducing", str(args.inducing), "--rounds", str(args.rounds), "--tol", str(args.tol)]
-    if args.converge:
-        jobs = [["--converge", str(args.converge)] + (["--exact"] if args.exact else [])]
+    if args.real:
+        common += ["--real", args.real]
+    if args.converge or args.fit:
+        jobs = [(["--converge", str(args.converge)] if args.converge else ["--fit"]) + (["--exact"] if args.exact else [])]
+    elif args.real:
+        jobs = [["--exact"], []]
     elif args.held_out:
         jobs = [["--held-out", str(args.held_out)]]
     else:
@@ -141,7 +190,7 @@ def main() -> None:
             jobs.append(["--frames", str(n_frames)])
     for extra in jobs:
         done = subprocess.run([sys.executable, __file__, "--child", *common, *extra], stdout=subprocess.PIPE,
-                              stderr=None if args.converge else subprocess.PIPE, text=True)
+                              stderr=None if args.converge or args.fit else subprocess.PIPE, text=True)
         if done.returncode != 0:
             emit(NAME, failed=" ".join(extra), error=(done.stderr or "").strip().splitlines()[-1:])
             continue
