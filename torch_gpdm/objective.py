@@ -110,8 +110,6 @@ def objective_and_gradients(model: GPDM, balance=1.0, *, boxed_priors: bool = Fa
     lam = resolve_balance(balance, model.data_dim, model.latent_dim)
     X, Y, log_w = model.X, model.Y, model.log_w
     n, d, q = model.n_frames, model.data_dim, model.latent_dim
-    # The scalar terms are Python floats: the same IEEE arithmetic as on float64 tensors, with no
-    # operation each (at N ~ 100, a small operation costs as much as a 100-element product).
     same_latents = cache is not None and cache.latents is not None and torch.equal(cache.latents, X)
     w = torch.exp(log_w)
     targets_y = Y * w
@@ -121,6 +119,8 @@ def objective_and_gradients(model: GPDM, balance=1.0, *, boxed_priors: bool = Fa
         cache.obs = None  # freed before its successor is built, so that the cache adds nothing to the peak
     data_y, grad_x, alpha_y, grad_obs, obs_neg_log_prior, factored = _kernel_term(
         model.obs_kernel, obs_params, X, targets_y, 1.0, boxed_priors, "observation kernel K_Y", reuse)
+    # The scalar terms are Python floats: the same IEEE arithmetic as on float64 tensors, with no
+    # operation each (at N ~ 100, a small operation costs as much as a 100-element product).
     log_lik_y = -0.5 * d * n * LOG_2PI - data_y + n * float(log_w.sum()) - obs_neg_log_prior
     log_lik_y = log_lik_y + d * math.log(2.0) - 0.5 * d * math.log(2.0 * math.pi * W_PRIOR_VARIANCE)
     log_lik_y = log_lik_y - 0.5 / W_PRIOR_VARIANCE * float((w * w).sum())
