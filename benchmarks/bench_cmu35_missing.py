@@ -2,14 +2,18 @@
 
 Protocol check: the two nearest-neighbour rows, which a correct representation and error code
 reproduce to the printed digits. Then the GPDM: trained (sparse with ``--inducing M`` points, or exact
-for M = 0; q=3, second order, linear+RBF, ``--rounds``) on the 31 training sequences, standardised; the hidden columns of test rows 63-124
-reconstructed by fitting the test sequence's latents to what is observed under the dynamics
+for M = 0; q=3, second order, linear+RBF, ``--rounds``) on the 31 training sequences, standardised;
+the hidden columns of test rows 63-124 reconstructed by fitting the test sequence's latents to what is observed under the dynamics
 (:func:`torch_gpdm.reconstruct.reconstruct_missing`), and scored like every row (SC, RA). Prints one
 JSON line per (method, part) with the published values beside, and ``--save DIR`` writes the
 GPDM's reconstructed hidden entries as ``leg.npy`` (62 x 7) and ``body.npy`` (62 x 30), radians,
-in the benchmark's column order.
+in the benchmark's column order. ``--vgpds`` adds VGPDS (:mod:`torch_gpdm.variational`: the
+latents integrated out under a temporal GP prior) with the test frames' latents inferred per frame
+and then under the temporal prior; with ``--save`` its entries go to ``vgpds_leg.npy`` and
+``vgpds_body.npy``.
 
     python benchmarks/bench_cmu35_missing.py [--rounds 50] [--inducing 200 0] [--save DIR]
+        [--vgpds [--vgpds-latent-dim 6] [--vgpds-inducing 100] [--vgpds-iterations 1000]]
 """
 
 from __future__ import annotations
@@ -32,7 +36,10 @@ from torch_gpdm.datasets.cmu35 import (
     load_cmu35,
     nearest_neighbour,
 )
+from torch_gpdm.files import atomic_write
 from torch_gpdm.reconstruct import reconstruct_missing
+from torch_gpdm.variational import VGPDS
+from torch_gpdm.variational import reconstruct_missing as vgpds_reconstruct
 
 from _common import SHARED_DATA, emit, require
 
@@ -43,12 +50,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=50, help="training rounds of the GPDM (10 L-BFGS steps each)")
     parser.add_argument("--latent-dim", type=int, default=3)
-    parser.add_argument("--inducing", type=int, nargs="+", default=[200],
+    parser.add_argument("--inducing", type=int, nargs="*", default=[200],
                         help="inducing points of the sparse GPDMs to run; 0 is the exact GPDM (slow here: ~1.7 s "
-                             "per objective evaluation at N=2613)")
+                             "per objective evaluation at N=2613); none: no GPDM")
     parser.add_argument("--balance", default="1", help="dynamics weight (a number or 'auto')")
     parser.add_argument("--save", type=Path, help="folder for leg.npy and body.npy (the first model's hidden entries)")
+    parser.add_argument("--vgpds", action="store_true", help="also train and score VGPDS")
+    parser.add_argument("--vgpds-latent-dim", type=int, default=6)
+    parser.add_argument("--vgpds-inducing", type=int, default=100)
+    parser.add_argument("--vgpds-iterations", type=int, default=1000)
+    parser.add_argument("--vgpds-temporal-lengthscale", type=float, default=5.0, help="initial, in frames")
+    parser.add_argument("--vgpds-fixed-noise", type=int, default=200, help="iterations with the noise fixed first")
     args = parser.parse_args()
+    if min(args.vgpds_latent_dim, args.vgpds_inducing, args.vgpds_iterations) < 1:
+        parser.error("--vgpds-latent-dim, --vgpds-inducing and --vgpds-iterations must be >= 1")
     torch.set_default_dtype(torch.float64)
     bench = load_cmu35(require(SHARED_DATA / "cmu_mocap_walk" / "cmu35WalkJog.mat").parent)
     truth = bench.test[FIRST_HIDDEN_ROW:]
@@ -99,8 +114,42 @@ def main() -> None:
                      target_SC=best, met=bool(errors["SC"] <= best), balance=balance,
                      objective=round(reconstruction.objective, 2), seconds=round(time.perf_counter() - began, 1))
                 if args.save and index == 0 and how == "with dynamics":
-                    args.save.mkdir(parents=True, exist_ok=True)
-                    np.save(args.save / f"{part}.npy", predicted)
+                    _save(args.save / f"{part}.npy", predicted)
+
+    if args.vgpds:
+        run_vgpds(args, bench, truth)
+
+
+def _save(path: Path, values: np.ndarray) -> None:
+    atomic_write(path, lambda stream: np.save(stream, values))
+
+
+def run_vgpds(args, bench, truth) -> None:
+    """Train VGPDS on the standardised training sequences and score both test-time inferences."""
+    mean, sd = bench.mean, bench.sd
+    label = f"VGPDS q={args.vgpds_latent_dim} (M={args.vgpds_inducing})"
+    began = time.perf_counter()
+    model = VGPDS([torch.as_tensor((s - mean) / sd) for s in bench.train], latent_dim=args.vgpds_latent_dim,
+                  inducing=args.vgpds_inducing, temporal_lengthscale=args.vgpds_temporal_lengthscale)
+    history = model.fit(args.vgpds_iterations, fixed_noise_iterations=args.vgpds_fixed_noise)
+    emit(NAME, stage="train", method=label, frames=model.n_frames, evaluations=history.evaluations,
+         bound=round(history.bound[-1], 1), seconds=round(time.perf_counter() - began, 1),
+         lengthscales=[round(v, 2) for v in torch.exp(model.log_lengthscales).tolist()])
+    standardised = (bench.test - mean) / sd
+    for part, hidden in HIDDEN.items():
+        observed = standardised.copy()
+        observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
+        for temporal, how in ((False, "per frame"), (True, "under the temporal prior")):
+            began = time.perf_counter()
+            filled = vgpds_reconstruct(model, observed, temporal=temporal).filled.numpy()
+            predicted = filled[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
+            errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+            best = min(v[part][0] for v in PUBLISHED.values())
+            emit(NAME, method=label, latents=how, part=part, SC=round(errors["SC"], 3), RA=round(errors["RA"], 3),
+                 target_SC=best, met=bool(errors["SC"] <= best), seconds=round(time.perf_counter() - began, 1))
+            if args.save and temporal:
+                _save(args.save / f"vgpds_{part}.npy", predicted)
+
 
 if __name__ == "__main__":
     main()

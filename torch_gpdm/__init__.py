@@ -3,10 +3,10 @@
 Trains on any ``(T, D)`` sequences; its core knows nothing of cameras or skeletons
 (ARCHITECTURE.md). The building blocks (``kernels``, ``gram``, ``dynamics``, ``linalg``,
 ``constraints``, ``errors``, ``files``), the model (``model``, with ``fit``, ``predict`` and the
-``checkpoint`` format), missing entries of new sequences (``reconstruct``), ``datasets``, the
-generic samplers (``mcmc``), the GPDM's sampling (``sampling``), the motion prior for tracking
-(``tracking``) and ``plotting``; ``app`` ties the packages together (skeleton and camera
-measurement models, pipeline, command line).
+``checkpoint`` format), missing entries of new sequences (``reconstruct``), VGPDS, the variational
+GP dynamical system (``variational``), ``datasets``, the generic samplers (``mcmc``), the GPDM's
+sampling (``sampling``), the motion prior for tracking (``tracking``) and ``plotting``; ``app``
+ties the packages together (skeleton and camera measurement models, pipeline, command line).
 """
 
 from .dynamics import resolve_balance
@@ -18,6 +18,7 @@ from .predict import MotionPrior, ObservationMap, mean_trajectory, project, simu
 from .reconstruct import Reconstruction, reconstruct_missing
 from .sampling import TrajectoryTarget, sample_trajectories
 from .training import FitHistory, FitResult, fit
+from .variational import VGPDS
 
 __version__ = "0.1.0"
 
@@ -37,6 +38,7 @@ __all__ = [
     "RBFKernel",
     "Reconstruction",
     "TrajectoryTarget",
+    "VGPDS",
     "__version__",
     "fit",
     "mean_trajectory",

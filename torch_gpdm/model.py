@@ -32,7 +32,7 @@ from .sparse import INDUCING_INITS, check_inducing_count, collapsed_data_term, c
 from .training import fit as fit_model
 
 
-def _as_sequences(data, dtype, device) -> tuple[list[torch.Tensor], torch.dtype, torch.device]:
+def as_sequences(data, dtype, device) -> tuple[list[torch.Tensor], torch.dtype, torch.device]:
     """Sequences ``[(T_i, D)]`` from an array, a tensor, a list of them or a MotionData."""
     if hasattr(data, "sequences"):
         data = data.sequences
@@ -134,7 +134,7 @@ class GPDM(nn.Module):
         device=None,
     ):
         super().__init__()
-        sequences, dtype, device = _as_sequences(Y, dtype, device)
+        sequences, dtype, device = as_sequences(Y, dtype, device)
         stacked = torch.cat(sequences, dim=0)
         n_frames, data_dim = stacked.shape
         if isinstance(latent_dim, bool) or not float(latent_dim).is_integer():

@@ -1,0 +1,113 @@
+"""VGPDS: its collapsed bound against dense numpy Gaussians, a fit and a reconstruction on a
+known curve, and its errors on bad input.
+
+Known values: with zero latent variance the bound is Titsias' (2009) bound on the GP marginal
+likelihood, ``log N(Y | 0, Q + I / beta) - beta D / 2 tr(K - Q)`` with ``Q = K_NM K_MM^-1 K_MN``,
+computed here with numpy's ``slogdet`` and ``solve``; with the inducing inputs at the latents it is
+the exact ``log N(Y | 0, K + I / beta)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torch_gpdm.variational import VGPDS, reconstruct_missing
+from torch_gpdm.variational.model import collapsed_bound
+from torch_gpdm.variational.psi import InducingPairs, rbf_psi_statistics
+
+
+def _kernel(a, b, lengthscales, variance):
+    return variance * np.exp(-0.5 * (((a[:, None] - b[None]) / lengthscales) ** 2).sum(-1))
+
+
+def _log_normal(Y, covariance):
+    """sum over columns of log N(y_d | 0, covariance)."""
+    n, d = Y.shape
+    _, logdet = np.linalg.slogdet(covariance)
+    return -0.5 * (d * (n * math.log(2 * math.pi) + logdet) + np.trace(Y.T @ np.linalg.solve(covariance, Y)))
+
+
+@pytest.mark.parametrize("at_the_latents", [False, True])
+def test_collapsed_bound_at_zero_variance_is_titsias_bound(at_the_latents):
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(12, 2))
+    Y = np.sin(X @ rng.normal(size=(2, 3))) + 0.1 * rng.normal(size=(12, 3))
+    Z = X.copy() if at_the_latents else rng.normal(size=(5, 2))
+    lengthscales, variance, precision = np.array([1.1, 0.7]), 1.4, 30.0
+    Kmm = _kernel(Z, Z, lengthscales, variance) + 1e-10 * np.eye(len(Z))
+    Knm = _kernel(X, Z, lengthscales, variance)
+    Q = Knm @ np.linalg.solve(Kmm, Knm.T)
+    expected = _log_normal(Y, Q + np.eye(12) / precision) - 0.5 * precision * 3 * np.trace(
+        _kernel(X, X, lengthscales, variance) - Q)
+    if at_the_latents:
+        exact = _log_normal(Y, _kernel(X, X, lengthscales, variance) + np.eye(12) / precision)
+        assert expected == pytest.approx(exact, rel=1e-6)
+
+    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))  # noqa: E731
+    psi1, psi2 = rbf_psi_statistics(t(X), t(np.zeros_like(X)), t(Z), t(lengthscales), t(variance),
+                                    InducingPairs(len(Z)))
+    value, _ = collapsed_bound(t(Y), t(12 * variance), psi1, psi2, torch.linalg.cholesky(t(Kmm)),
+                               t(math.log(precision)))
+    assert float(value) == pytest.approx(expected, rel=1e-7)
+
+
+def _curve(frames: int, phase: float, rng) -> np.ndarray:
+    """(frames, 6): a closed curve in 6-D, phase advancing 0.25 rad per frame, small noise."""
+    angle = phase + 0.25 * np.arange(frames)
+    columns = [np.sin(angle), np.cos(angle), np.sin(2 * angle), np.cos(2 * angle), np.sin(angle) * np.cos(2 * angle),
+               np.cos(angle) + 0.5 * np.sin(2 * angle)]
+    return np.stack(columns, 1) + 0.03 * rng.normal(size=(frames, 6))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    rng = np.random.default_rng(4)
+    model = VGPDS([_curve(60, 0.0, rng), _curve(45, 1.0, rng)], latent_dim=2, inducing=15, temporal_lengthscale=4.0)
+    history = model.fit(120, fixed_noise_iterations=20)
+    return model, history, rng
+
+
+def test_fit_raises_the_bound_and_reconstructs_hidden_columns(fitted):
+    model, history, rng = fitted
+    assert history.bound[-1] > history.bound[0] + 100
+    assert all(math.isfinite(b) for b in history.bound)
+    test = _curve(40, 2.3, rng)
+    observed = test.copy()
+    hidden = [2, 4]
+    observed[20:, hidden] = np.nan
+    for temporal in (True, False):
+        result = reconstruct_missing(model, observed, temporal=temporal, iterations=200)
+        error = np.sqrt(np.mean((result.filled.numpy()[20:, hidden] - test[20:, hidden]) ** 2))
+        spread = test[20:, hidden].std()
+        assert error < 0.2 * spread, (temporal, error, spread)  # predicting the column mean gives ~1.0 spread
+        np.testing.assert_array_equal(result.filled.numpy()[:20], test[:20])  # observed entries kept
+
+
+def test_bad_input_is_named():
+    rng = np.random.default_rng(0)
+    data = _curve(30, 0.0, rng)
+    with pytest.raises(ValueError, match="NaN"):
+        VGPDS(np.where(np.arange(6) == 2, np.nan, data), latent_dim=2, inducing=5)
+    with pytest.raises(ValueError, match="latent_dim"):
+        VGPDS(data, latent_dim=6, inducing=5)
+    with pytest.raises(ValueError, match="inducing"):
+        VGPDS(data, latent_dim=2, inducing=0)
+    with pytest.warns(UserWarning, match="inducing inputs for 30 frames"):
+        model = VGPDS(data, latent_dim=2, inducing=40)
+    assert model.inducing_inputs.shape == (30, 2)
+    with pytest.raises(ValueError, match=r"\(T, D=6\)"):
+        reconstruct_missing(model, data[:, :5])
+    with pytest.raises(ValueError, match="inf"):
+        reconstruct_missing(model, np.where(np.arange(6) == 1, np.inf, data))
+    with pytest.raises(ValueError, match="no entry"):
+        reconstruct_missing(model, np.full_like(data, np.nan))
+    gap = data.copy()
+    gap[3] = np.nan
+    with pytest.raises(ValueError, match="nothing places it"):
+        reconstruct_missing(model, gap, temporal=False)
+    with pytest.raises(ValueError, match="iterations"):
+        model.fit(-1)
