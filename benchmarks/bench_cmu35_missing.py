@@ -3,17 +3,19 @@
 Protocol check: the two nearest-neighbour rows, which a correct representation and error code
 reproduce to the printed digits. Then the GPDM: trained (sparse with ``--inducing M`` points, or exact
 for M = 0; q=3, second order, linear+RBF, ``--rounds``) on the 31 training sequences, standardised;
-the hidden columns of test rows 63-124 reconstructed by fitting the test sequence's latents to what is observed under the dynamics
-(:func:`torch_gpdm.reconstruct.reconstruct_missing`), and scored like every row (SC, RA). Prints one
-JSON line per (method, part) with the published values beside, and ``--save DIR`` writes the
+the hidden columns of test rows 63-124 reconstructed by fitting the test sequence's latents to what
+is observed under the dynamics (:func:`torch_gpdm.reconstruct.reconstruct_missing`), and scored like
+every row (SC, RA). Prints one JSON line per (method, part) with the published values beside, and
+``--save DIR`` writes the
 GPDM's reconstructed hidden entries as ``leg.npy`` (62 x 7) and ``body.npy`` (62 x 30), radians,
 in the benchmark's column order. ``--vgpds`` adds VGPDS (:mod:`torch_gpdm.variational`: the
 latents integrated out under a temporal GP prior) with the test frames' latents inferred per frame
-and then under the temporal prior; with ``--save`` its entries go to ``vgpds_leg.npy`` and
-``vgpds_body.npy``.
+and then under the temporal prior, for each of ``--vgpds-seeds`` and their ensemble; with ``--save``
+each model's entries (the second's) go to ``vgpds_seed{S}_leg.npy`` and ``vgpds_seed{S}_body.npy``,
+and the trained model to ``vgpds_seed{S}.pt``.
 
     python benchmarks/bench_cmu35_missing.py [--rounds 50] [--inducing 200 0] [--save DIR]
-        [--vgpds [--vgpds-latent-dim 6] [--vgpds-inducing 100] [--vgpds-iterations 1000]]
+        [--vgpds [--vgpds-latent-dim 6] [--vgpds-inducing 100] [--vgpds-iterations 1000] [--vgpds-seeds 0 2]]
 """
 
 from __future__ import annotations
@@ -61,6 +63,9 @@ def main() -> None:
     parser.add_argument("--vgpds-iterations", type=int, default=1000)
     parser.add_argument("--vgpds-temporal-lengthscale", type=float, default=5.0, help="initial, in frames")
     parser.add_argument("--vgpds-fixed-noise", type=int, default=200, help="iterations with the noise fixed first")
+    parser.add_argument("--vgpds-seeds", type=int, nargs="+", default=[0],
+                        help="seeds of the inducing inputs' subsets: one model each, and with several, the rows of "
+                             "their ensemble (the hidden entries averaged over the models)")
     args = parser.parse_args()
     if min(args.vgpds_latent_dim, args.vgpds_inducing, args.vgpds_iterations) < 1:
         parser.error("--vgpds-latent-dim, --vgpds-inducing and --vgpds-iterations must be >= 1")
@@ -117,25 +122,40 @@ def main() -> None:
                     _save(args.save / f"{part}.npy", predicted)
 
     if args.vgpds:
-        run_vgpds(args, bench, truth)
+        filled = {seed: run_vgpds(args, bench, truth, seed) for seed in args.vgpds_seeds}
+        if len(filled) > 1:
+            label = f"VGPDS q={args.vgpds_latent_dim} (M={args.vgpds_inducing}), ensemble of seeds {args.vgpds_seeds}"
+            for part, hidden in HIDDEN.items():
+                for how in ("per frame", "under the temporal prior"):
+                    predicted = np.mean([entries[part, how] for entries in filled.values()], axis=0)
+                    errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+                    best = min(v[part][0] for v in PUBLISHED.values())
+                    emit(NAME, method=label, latents=how, part=part, SC=round(errors["SC"], 3),
+                         RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best))
 
 
 def _save(path: Path, values: np.ndarray) -> None:
     atomic_write(path, lambda stream: np.save(stream, values))
 
 
-def run_vgpds(args, bench, truth) -> None:
-    """Train VGPDS on the standardised training sequences and score both test-time inferences."""
+def run_vgpds(args, bench, truth, seed: int) -> dict:
+    """Train VGPDS on the standardised training sequences and score both test-time inferences;
+    returns the hidden entries ``{(part, how): (62, |hidden|)}``, radians."""
     mean, sd = bench.mean, bench.sd
-    label = f"VGPDS q={args.vgpds_latent_dim} (M={args.vgpds_inducing})"
+    label = f"VGPDS q={args.vgpds_latent_dim} (M={args.vgpds_inducing}, seed {seed})"
     began = time.perf_counter()
     model = VGPDS([torch.as_tensor((s - mean) / sd) for s in bench.train], latent_dim=args.vgpds_latent_dim,
-                  inducing=args.vgpds_inducing, temporal_lengthscale=args.vgpds_temporal_lengthscale)
+                  inducing=args.vgpds_inducing, temporal_lengthscale=args.vgpds_temporal_lengthscale,
+                  seed=seed)
     history = model.fit(args.vgpds_iterations, fixed_noise_iterations=args.vgpds_fixed_noise)
     emit(NAME, stage="train", method=label, frames=model.n_frames, evaluations=history.evaluations,
          bound=round(history.bound[-1], 1), seconds=round(time.perf_counter() - began, 1),
-         lengthscales=[round(v, 2) for v in torch.exp(model.log_lengthscales).tolist()])
+         lengthscales=[round(v, 2) for v in torch.exp(model.log_lengthscales).tolist()],
+         temporal_lengthscale=round(float(torch.exp(model.log_temporal_lengthscale)), 2))
+    if args.save:
+        model.save(args.save / f"vgpds_seed{seed}.pt")
     standardised = (bench.test - mean) / sd
+    entries = {}
     for part, hidden in HIDDEN.items():
         observed = standardised.copy()
         observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
@@ -143,12 +163,14 @@ def run_vgpds(args, bench, truth) -> None:
             began = time.perf_counter()
             filled = vgpds_reconstruct(model, observed, temporal=temporal).filled.numpy()
             predicted = filled[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
+            entries[part, how] = predicted
             errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
             best = min(v[part][0] for v in PUBLISHED.values())
             emit(NAME, method=label, latents=how, part=part, SC=round(errors["SC"], 3), RA=round(errors["RA"], 3),
                  target_SC=best, met=bool(errors["SC"] <= best), seconds=round(time.perf_counter() - began, 1))
             if args.save and temporal:
-                _save(args.save / f"vgpds_{part}.npy", predicted)
+                _save(args.save / f"vgpds_seed{seed}_{part}.npy", predicted)
+    return entries
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from ..lbfgs import LBFGS
+from .psi import rbf_psi_statistics
 from .temporal import mean_field_kl
 
 __all__ = ["VGPDSPredictor", "VGPDSReconstruction", "reconstruct_missing"]
@@ -37,29 +38,38 @@ __all__ = ["VGPDSPredictor", "VGPDSReconstruction", "reconstruct_missing"]
 
 class VGPDSPredictor:
     """The trained model's fixed ``q(u)``: ``weights a (M, D)`` and ``correction (M, M)`` =
-    ``K_MM^-1 - (K_MM + beta Psi2)^-1`` (module docstring), computed once."""
+    ``K_MM^-1 - (K_MM + beta Psi2)^-1`` (module docstring), computed once, with the kernel's
+    parameters detached (inference never touches the model's gradients)."""
 
     def __init__(self, model):
-        self.model = model
         with torch.no_grad():
-            _, parts = model._bound()
+            _, parts = model.bound_terms()
             factor, inner_factor = parts["factor"], parts["inner_factor"]
             self.precision = parts["precision"]
             self.weights = self.precision * torch.linalg.solve_triangular(
                 factor.T, torch.linalg.solve_triangular(inner_factor.T, parts["projected"], upper=True), upper=True)
+            # formed once (M x M) for the per-frame traces tr(correction Psi2_t)
             self.correction = torch.cholesky_inverse(factor) - torch.cholesky_inverse(factor @ inner_factor)
+            self.inducing = model.inducing_inputs.detach()
+            self.lengthscales = torch.exp(model.log_lengthscales.detach())
+            self.variance = torch.exp(model.log_variance.detach())
+        self.pairs, self.data_mean = model.pairs, model.mean
+
+    def _psi(self, means, variances, per_frame: bool = False):
+        return rbf_psi_statistics(means, variances, self.inducing, self.lengthscales, self.variance, self.pairs,
+                                  per_frame=per_frame)
 
     def mean(self, means: torch.Tensor, variances: torch.Tensor) -> torch.Tensor:
         """Predictive mean ``(T, D)`` (data units) at latents ``N(means, variances)`` ``(T, q)``."""
-        psi1, _ = self.model.psi_statistics(means, variances)
-        return psi1 @ self.weights + self.model.mean
+        psi1, _ = self._psi(means, variances)
+        return psi1 @ self.weights + self.data_mean
 
     def expected_misfit(self, means, variances, centred, seen) -> torch.Tensor:
         """``-sum E_q[log N(...)]`` over the ``seen (T, D)`` entries of ``centred (T, D)``, without
         its constant (module docstring), differentiable in ``means``/``variances``."""
-        psi1, psi2 = self.model.psi_statistics(means, variances, per_frame=True)
+        psi1, psi2 = self._psi(means, variances, per_frame=True)
         fitted = psi1 @ self.weights  # (T, D)
-        leftover = torch.exp(self.model.log_variance) - torch.einsum("mk,tmk->t", self.correction, psi2)
+        leftover = self.variance - torch.einsum("mk,tmk->t", self.correction, psi2)
         spread = torch.einsum("tmk,md,kd->td", psi2, self.weights, self.weights) - fitted ** 2
         weight = seen.to(centred.dtype)
         return 0.5 * self.precision * (((centred - fitted) ** 2 + leftover[:, None] + spread) * weight).sum()

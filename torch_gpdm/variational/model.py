@@ -29,7 +29,10 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from ..errors import GPDMNumericalError
+from ..checkpoint import VGPDS_FORMAT
+from ..checkpoint import read as read_checkpoint
+from ..checkpoint import write as write_checkpoint
+from ..errors import CheckpointError, GPDMNumericalError
 from ..lbfgs import LBFGS
 from ..linalg import safe_cholesky
 from ..model import as_sequences, pca_latents
@@ -62,7 +65,8 @@ class VGPDS(nn.Module):
     Args:
         Y: an ``(N, D)`` array/tensor or a list of ``(T_i, D)`` sequences (each its own temporal prior).
         latent_dim: ``q`` (default 6; the ARD lengthscales switch off the dimensions the data do not
-            need. VGPDS used 9 on CMU-35; 9 here gave a lower bound, -125k against -78k).
+            need. VGPDS's own CMU-35 settings, q = 9 among them, reached a far lower bound here: -125k
+            against -77k).
         inducing: ``M`` inducing inputs (default 100), a random subset of the initial latent means.
         temporal_lengthscale: the temporal prior's initial lengthscale, in frames (learned).
         seed: for the inducing subset.
@@ -130,10 +134,10 @@ class VGPDS(nn.Module):
         """``K_t (steps, steps)`` of the latents' temporal prior."""
         return temporal_kernel(steps, torch.exp(self.log_temporal_lengthscale))
 
-    def _centre_for(self, means: torch.Tensor, layout: SequenceLayout | None = None) -> torch.Tensor:
-        """``mubar`` with ``(K_t + 1e-3 I) mubar = means`` per sequence: regularised, since ``K_t`` is
-        near singular (its jitter is 1e-6) and an exact solve would start ``mubar`` far out."""
-        layout = layout or self.layout
+    def _centre_for(self, means: torch.Tensor) -> torch.Tensor:
+        """``mubar`` with ``(K_t + 1e-3 I) mubar = means`` per training sequence: regularised, since
+        ``K_t`` is near singular (its jitter is 1e-6) and an exact solve would start ``mubar`` far out."""
+        layout = self.layout
         kernel = self.temporal_prior(layout.longest).detach()
         eye = torch.eye(layout.longest, dtype=kernel.dtype, device=kernel.device)
         centre = torch.empty_like(means)
@@ -162,9 +166,10 @@ class VGPDS(nn.Module):
 
     def bound(self) -> torch.Tensor:
         """The variational lower bound on ``log p(Y)`` (module docstring), differentiable."""
-        return self._bound()[0]
+        return self.bound_terms()[0]
 
-    def _bound(self):
+    def bound_terms(self) -> tuple[torch.Tensor, dict]:
+        """The bound and the pieces prediction reuses (:func:`collapsed_bound`'s)."""
         means, variances, kl = self.latent_posterior()
         psi1, psi2 = self.psi_statistics(means, variances)
         factor = self._inducing_factor()
@@ -172,8 +177,38 @@ class VGPDS(nn.Module):
         data, parts = collapsed_bound(self.Y, variance_total, psi1, psi2, factor, self.log_precision)
         return data - kl, parts
 
+    # ---- checkpoints
+    def save(self, path, *, metadata: dict | None = None):
+        """Write a versioned checkpoint atomically (:mod:`torch_gpdm.checkpoint`, format
+        ``torch-gpdm/vgpds``): the config, every parameter and the (centred) data."""
+        state = self.state_dict()
+        bad = [name for name, value in state.items() if not bool(torch.isfinite(value).all())]
+        if bad:
+            raise ValueError(f"the model's {', '.join(bad)} hold NaN or inf; not saving it")
+        config = {"latent_dim": self.latent_dim, "inducing": int(self.inducing_inputs.shape[0]),
+                  "lengths": list(self.layout.lengths), "dtype": str(self.Y.dtype).removeprefix("torch.")}
+        return write_checkpoint(path, config, state, metadata=metadata, kind=VGPDS_FORMAT)
+
+    @classmethod
+    def load(cls, path, *, map_location=None) -> VGPDS:
+        """Rebuild a model saved by :meth:`save`, bit for bit (no arbitrary unpickling)."""
+        payload = read_checkpoint(path, kind=VGPDS_FORMAT)
+        config, state = payload["config"], payload["state"]
+        try:
+            centred = state["Y"]
+            pieces = list(torch.split(centred, [int(n) for n in config["lengths"]]))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                model = cls(pieces, latent_dim=int(config["latent_dim"]), inducing=int(config["inducing"]),
+                            dtype=getattr(torch, config["dtype"]))
+            model.load_state_dict(state)
+        except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as error:
+            raise CheckpointError(f"{path}: checkpoint contents do not rebuild a VGPDS ({error})") from error
+        model.metadata = dict(payload.get("metadata", {}))
+        return model.to(map_location) if map_location is not None else model
+
     # ---- fitting
-    def fit(self, iterations: int = 800, *, fixed_noise_iterations: int = 200, tol: float = 1e-7,
+    def fit(self, iterations: int = 1000, *, fixed_noise_iterations: int = 200, tol: float = 1e-7,
             block: int = 10, progress: bool = False) -> VGPDSHistory:
         """Maximise the bound by L-BFGS: first ``fixed_noise_iterations`` with the noise precision
         fixed (VGPDS's initialisation, so the latents explain the data before the noise can), then up
@@ -199,8 +234,9 @@ class VGPDS(nn.Module):
             done = 0
             while done < count:
                 optimiser.step(closure)
-                done += block
-                bar.update(min(block, count - done + block))
+                step = min(block, count - done)
+                done += step
+                bar.update(step)
                 with torch.no_grad():
                     current = float(self.bound())
                 previous = history.bound[-1]

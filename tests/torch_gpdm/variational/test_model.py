@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import torch
 
+from torch_gpdm import GPDM
+from torch_gpdm.errors import CheckpointError
 from torch_gpdm.variational import VGPDS, reconstruct_missing
 from torch_gpdm.variational.model import collapsed_bound
 from torch_gpdm.variational.psi import InducingPairs, rbf_psi_statistics
@@ -79,12 +81,34 @@ def test_fit_raises_the_bound_and_reconstructs_hidden_columns(fitted):
     observed = test.copy()
     hidden = [2, 4]
     observed[20:, hidden] = np.nan
+    model.zero_grad(set_to_none=True)
     for temporal in (True, False):
         result = reconstruct_missing(model, observed, temporal=temporal, iterations=200)
+        assert all(p.grad is None for p in model.parameters())  # inference leaves the model alone
         error = np.sqrt(np.mean((result.filled.numpy()[20:, hidden] - test[20:, hidden]) ** 2))
         spread = test[20:, hidden].std()
         assert error < 0.2 * spread, (temporal, error, spread)  # predicting the column mean gives ~1.0 spread
         np.testing.assert_array_equal(result.filled.numpy()[:20], test[:20])  # observed entries kept
+
+
+def test_checkpoint_round_trip_is_exact(fitted, tmp_path):
+    model, _, rng = fitted
+    path = model.save(tmp_path / "vgpds.pt", metadata={"note": "curve"})
+    loaded = VGPDS.load(path)
+    for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), name
+    with torch.no_grad():
+        assert float(loaded.bound()) == float(model.bound())
+    assert loaded.metadata == {"note": "curve"}
+    observed = _curve(20, 0.5, rng)
+    observed[10:, 3] = np.nan
+    np.testing.assert_array_equal(reconstruct_missing(loaded, observed, iterations=50).filled.numpy(),
+                                  reconstruct_missing(model, observed, iterations=50).filled.numpy())
+    gpdm = GPDM(_curve(30, 0.0, rng), latent_dim=2)
+    with pytest.raises(CheckpointError, match="torch-gpdm/vgpds.*format tag 'torch-gpdm/gpdm'"):
+        VGPDS.load(gpdm.save(tmp_path / "gpdm.pt"))
+    with pytest.raises(CheckpointError, match="torch-gpdm/gpdm.*format tag 'torch-gpdm/vgpds'"):
+        GPDM.load(path)
 
 
 def test_bad_input_is_named():
