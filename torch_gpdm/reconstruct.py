@@ -24,7 +24,7 @@ import torch
 
 from .predict import ObservationMap
 
-__all__ = ["Reconstruction", "reconstruct_missing"]
+__all__ = ["Reconstruction", "checked_observations", "reconstruct_missing"]
 
 
 @dataclass
@@ -60,6 +60,23 @@ def _start(model, observe: ObservationMap, observed: torch.Tensor, seen: torch.T
     return start
 
 
+def checked_observations(observed, data_dim: int, dtype, device, *, alone: str | None = None):
+    """``observed (T, D)`` as a tensor and its ``seen`` mask (finite entries), or a ``ValueError``
+    naming what is wrong: the shape, inf, no observed entry, or (when ``alone`` names the option
+    under which frames are fitted on their own) a frame with nothing observed."""
+    observed = torch.as_tensor(observed, dtype=dtype, device=device)
+    if observed.ndim != 2 or observed.shape[1] != data_dim:
+        raise ValueError(f"observed must be (T, D={data_dim}), got shape {tuple(observed.shape)}")
+    if torch.isinf(observed).any():
+        raise ValueError("observed holds inf; mark missing entries with NaN")
+    seen = torch.isfinite(observed)
+    if not bool(seen.any()):
+        raise ValueError("observed has no entry to fit")
+    if alone is not None and not bool(seen.any(1).all()):
+        raise ValueError(f"a frame has no observed entry: with {alone} nothing places it")
+    return observed, seen
+
+
 def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int = 20,
                         iterations: int = 50, start=None) -> Reconstruction:
     """Fill the missing (NaN) entries of ``observed (T, D)`` with ``model`` (module docstring).
@@ -76,16 +93,8 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
             and ``dynamics=False``.
     """
     dtype, device = model.X.dtype, model.X.device
-    observed = torch.as_tensor(observed, dtype=dtype, device=device)
-    if observed.ndim != 2 or observed.shape[1] != model.data_dim:
-        raise ValueError(f"observed must be (T, D={model.data_dim}), got shape {tuple(observed.shape)}")
-    if torch.isinf(observed).any():
-        raise ValueError("observed holds inf; mark missing entries with NaN")
-    seen = torch.isfinite(observed)
-    if not bool(seen.any()):
-        raise ValueError("observed has no entry to fit")
-    if not dynamics and not bool(seen.any(1).all()):
-        raise ValueError("a frame has no observed entry: with dynamics=False nothing places it")
+    observed, seen = checked_observations(observed, model.data_dim, dtype, device,
+                                          alone=None if dynamics else "dynamics=False")
     observe = ObservationMap(model)
     prior = model.motion_prior()
     spec = model.spec

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from ..lbfgs import LBFGS
+from ..reconstruct import checked_observations
 from .psi import rbf_psi_statistics
 from .temporal import mean_field_kl
 
@@ -135,16 +136,8 @@ def reconstruct_missing(model, observed, *, temporal: bool = True, iterations: i
             its observed entries (VGPDS's initialisation).
     """
     dtype, device = model.Y.dtype, model.Y.device
-    observed = torch.as_tensor(observed, dtype=dtype, device=device)
-    if observed.ndim != 2 or observed.shape[1] != model.data_dim:
-        raise ValueError(f"observed must be (T, D={model.data_dim}), got shape {tuple(observed.shape)}")
-    if torch.isinf(observed).any():
-        raise ValueError("observed holds inf; mark missing entries with NaN")
-    seen = torch.isfinite(observed)
-    if not bool(seen.any()):
-        raise ValueError("observed has no entry to fit")
-    if not temporal and not bool(seen.any(1).all()):
-        raise ValueError("a frame has no observed entry: with temporal=False nothing places it")
+    observed, seen = checked_observations(observed, model.data_dim, dtype, device,
+                                          alone=None if temporal else "temporal=False")
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     frames = observed.shape[0]
