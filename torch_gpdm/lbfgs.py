@@ -11,11 +11,12 @@ rounds need.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 
 import torch
 
-__all__ = ["LBFGS"]
+__all__ = ["LBFGS", "GuardedClosure"]
 
 #: sufficient decrease and curvature constants of the strong Wolfe conditions
 ARMIJO, CURVATURE = 1e-4, 0.9
@@ -36,6 +37,37 @@ def _cubic_minimiser(x1, f1, g1, x2, f2, g2, low, high) -> float:
         return 0.5 * (low + high)
     point = x2 - (x2 - x1) * (g2 + d2 - d1) / denominator
     return min(max(point, low), high) if math.isfinite(point) else 0.5 * (low + high)
+
+
+class GuardedClosure:
+    """A closure for :meth:`LBFGS.step` from ``evaluate() -> scalar tensor`` over ``params``: it clears
+    their gradients, backpropagates and returns the value as a float. A numerical failure (one of
+    ``errors`` raised, or a non-finite value) returns inf with no gradients, so that the line search
+    backs off; warnings (jitter in a trial step) are silenced. Counts ``calls`` and ``failures``."""
+
+    def __init__(self, evaluate: Callable[[], torch.Tensor], params: Sequence[torch.Tensor], *,
+                 errors: tuple[type[BaseException], ...] = (torch.linalg.LinAlgError,)):
+        self.evaluate, self.params, self.errors = evaluate, list(params), errors
+        self.calls = self.failures = 0
+
+    def __call__(self) -> float:
+        self.calls += 1
+        for p in self.params:
+            p.grad = None
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                value = self.evaluate()
+            value.backward()
+            number = float(value.detach())
+            if math.isfinite(number):
+                return number
+        except self.errors:
+            pass
+        self.failures += 1
+        for p in self.params:
+            p.grad = None  # read as zeros by the optimiser
+        return math.inf
 
 
 class LBFGS:

@@ -372,7 +372,7 @@ class GPDM(nn.Module):
             ValueError: a parameter or buffer holds NaN or inf (a model that could only give NaN).
         """
         state = self.state_dict()
-        bad = _non_finite(state)
+        bad = non_finite(state)
         if bad:
             raise ValueError(f"the model's {', '.join(bad)} hold NaN or inf; not saving a model that cannot predict "
                              "(refit it, e.g. with a smaller learning step or scaled data)")
@@ -497,7 +497,7 @@ class GPDM(nn.Module):
         )
 
 
-def _non_finite(state: dict) -> list[str]:
+def non_finite(state: dict) -> list[str]:
     """Names of the floating tensors of ``state`` that hold NaN or inf."""
     return [name for name, value in state.items() if isinstance(value, torch.Tensor)
             and value.is_floating_point() and not bool(torch.isfinite(value).all())]
@@ -508,7 +508,7 @@ def _check_state(config: dict, state: dict) -> None:
     NaN or inf, a floating type other than the config's, or buffers that disagree in size."""
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError("the state holds something other than tensors")
-    bad = _non_finite(state)
+    bad = non_finite(state)
     if bad:
         raise CheckpointError(f"{', '.join(bad)} hold NaN or inf; the model would predict NaN")
     dtype = str(config.get("dtype"))

@@ -4,13 +4,14 @@ recursion against the loop of Nocedal & Wright's Algorithm 7.4, and its reason t
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 
 import pytest
 import torch
 
-from torch_gpdm.lbfgs import LBFGS
+from torch_gpdm.lbfgs import LBFGS, GuardedClosure
 
 
 def _closure(params, function):
@@ -142,3 +143,22 @@ def test_value_is_the_objective_where_a_step_leaves_the_parameters():
         first = optimiser.step(closure)
         assert optimiser.value <= first
         assert optimiser.value == float(_rosenbrock(x.detach()))
+
+
+def test_guarded_closure_turns_a_numerical_failure_into_inf():
+    x = torch.tensor([1.0, -2.0], dtype=torch.float64, requires_grad=True)
+    failing = {"now": False}
+
+    def evaluate():
+        if failing["now"]:
+            torch.linalg.cholesky(-torch.eye(2, dtype=torch.float64))  # not positive definite
+        return (x ** 2).sum()
+
+    closure = GuardedClosure(evaluate, [x])
+    assert closure() == 5.0
+    assert x.grad.tolist() == [2.0, -4.0]
+    failing["now"] = True
+    assert closure() == math.inf and x.grad is None
+    nan_closure = GuardedClosure(lambda: (x * float("nan")).sum(), [x])
+    assert nan_closure() == math.inf and x.grad is None
+    assert (closure.calls, closure.failures, nan_closure.failures) == (2, 1, 1)

@@ -23,13 +23,11 @@ family keeps ``mu`` itself as the free parameter.
 
 from __future__ import annotations
 
-import math
-import warnings
 from dataclasses import dataclass
 
 import torch
 
-from ..lbfgs import LBFGS
+from ..lbfgs import LBFGS, GuardedClosure
 from ..reconstruct import checked_observations
 from .psi import rbf_psi_statistics
 from .temporal import mean_field_kl
@@ -98,26 +96,10 @@ def _fit_latents(predictor, centred, seen, means, log_variances, divergence, ite
         return predictor.expected_misfit(means, torch.exp(log_variances), centred, seen) + divergence(
             means, log_variances)
 
-    def closure():
-        means.grad = log_variances.grad = None
-        try:
-            value = objective()
-            value.backward()
-            number = float(value.detach())
-            if math.isfinite(number):
-                return number
-        except torch.linalg.LinAlgError:
-            pass
-        means.grad, log_variances.grad = torch.zeros_like(means), torch.zeros_like(log_variances)
-        return math.inf
-
     optimiser = LBFGS([means, log_variances], max_iter=iterations, history_size=20, tolerance_grad=1e-10,
                       tolerance_change=1e-13)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        optimiser.step(closure)
-    with torch.no_grad():
-        return means.detach(), log_variances.detach(), float(objective())
+    optimiser.step(GuardedClosure(objective, [means, log_variances]))
+    return means.detach(), log_variances.detach(), optimiser.value
 
 
 def _standard_normal_kl(means, log_variances):

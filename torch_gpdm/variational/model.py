@@ -33,9 +33,9 @@ from ..checkpoint import VGPDS_FORMAT
 from ..checkpoint import read as read_checkpoint
 from ..checkpoint import write as write_checkpoint
 from ..errors import CheckpointError, GPDMNumericalError
-from ..lbfgs import LBFGS
+from ..lbfgs import LBFGS, GuardedClosure
 from ..linalg import safe_cholesky
-from ..model import as_sequences, pca_latents
+from ..model import as_sequences, non_finite, pca_latents
 from .psi import InducingPairs, rbf_psi_statistics
 from .temporal import SequenceLayout, temporal_kernel, temporal_posterior
 
@@ -182,7 +182,7 @@ class VGPDS(nn.Module):
         """Write a versioned checkpoint atomically (:mod:`torch_gpdm.checkpoint`, format
         ``torch-gpdm/vgpds``): the config, every parameter and the (centred) data."""
         state = self.state_dict()
-        bad = [name for name, value in state.items() if not bool(torch.isfinite(value).all())]
+        bad = non_finite(state)
         if bad:
             raise ValueError(f"the model's {', '.join(bad)} hold NaN or inf; not saving it")
         config = {"latent_dim": self.latent_dim, "inducing": int(self.inducing_inputs.shape[0]),
@@ -230,15 +230,15 @@ class VGPDS(nn.Module):
             if count == 0:
                 continue
             optimiser = LBFGS(params, max_iter=min(block, count), history_size=20)
-            closure = _NegativeBound(self, params, history)
+            closure = GuardedClosure(lambda: -self.bound(), params,
+                                     errors=(torch.linalg.LinAlgError, GPDMNumericalError))
             done = 0
             while done < count:
                 optimiser.step(closure)
                 step = min(block, count - done)
                 done += step
                 bar.update(step)
-                with torch.no_grad():
-                    current = float(self.bound())
+                current = -optimiser.value  # the bound where the step left the parameters
                 previous = history.bound[-1]
                 history.bound.append(current)
                 if not math.isfinite(current):
@@ -246,6 +246,8 @@ class VGPDS(nn.Module):
                                              "or inducing inputs")
                 if params is stages[-1][0] and current - previous <= tol * (1 + abs(current)):
                     break
+            history.evaluations += closure.calls
+            history.failed_evaluations += closure.failures
         bar.close()
         log.info("VGPDS fit: bound %.6g -> %.6g in %d evaluations", history.bound[0], history.bound[-1],
                  history.evaluations)
@@ -277,36 +279,3 @@ def collapsed_bound(targets: torch.Tensor, psi0: torch.Tensor, psi1: torch.Tenso
              - 0.5 * precision * (targets ** 2).sum() + 0.5 * precision ** 2 * (projected ** 2).sum()
              - 0.5 * precision * dims * psi0 + 0.5 * precision * dims * torch.trace(inner))
     return value, dict(factor=factor, inner_factor=inner_factor, projected=projected, precision=precision)
-
-
-class _NegativeBound:
-    """L-BFGS closure: ``-bound`` with gradients on ``params``; a numerical failure (a step that makes
-    a factorisation fail) returns inf, so that the line search backs off."""
-
-    def __init__(self, model: VGPDS, params, history: VGPDSHistory):
-        self.model, self.params, self.history = model, params, history
-        self.frozen = [p for p in model.parameters() if all(p is not q for q in params)]
-
-    def __call__(self) -> float:
-        self.history.evaluations += 1
-        for p in self.frozen:
-            p.requires_grad_(False)
-        try:
-            for p in self.params:
-                p.grad = None
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # jitter inside a line search's trial step
-                value = -self.model.bound()
-            value.backward()
-            number = float(value.detach())
-            if math.isfinite(number):
-                return number
-        except (torch.linalg.LinAlgError, GPDMNumericalError):
-            pass
-        finally:
-            for p in self.frozen:
-                p.requires_grad_(True)
-        self.history.failed_evaluations += 1
-        for p in self.params:
-            p.grad = torch.zeros_like(p)
-        return math.inf
