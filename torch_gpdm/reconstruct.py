@@ -12,6 +12,10 @@ minimise
 density), by L-BFGS from each frame's best training latent (the one whose reconstruction is
 closest over that frame's observed entries). The missing entries are the observation map's mean at
 the fitted latents. The model's own latents and hyperparameters stay fixed.
+
+With ``offset=True`` the filled entries also get the sequence's own offset from the model
+(:func:`sequence_offset`): a new sequence sits off the training manifold by a roughly constant
+amount per channel (posture, marker placement), which its observed entries show.
 """
 
 from __future__ import annotations
@@ -24,20 +28,22 @@ import torch
 
 from .predict import ObservationMap
 
-__all__ = ["Reconstruction", "checked_observations", "reconstruct_missing"]
+__all__ = ["Reconstruction", "checked_observations", "reconstruct_missing", "sequence_offset"]
 
 
 @dataclass
 class Reconstruction:
     """``latents (T, q)``; ``mean``/``variance (T, D)`` the observation map there (data units);
-    ``filled (T, D)`` the input with its missing entries replaced by ``mean``; ``objective`` the
-    final value of the module docstring's objective."""
+    ``filled (T, D)`` the input with its missing entries replaced by ``mean + offset``; ``objective``
+    the final value of the module docstring's objective; ``offset (D,)`` the sequence's offset
+    (:func:`sequence_offset`; zeros unless asked for)."""
 
     latents: torch.Tensor
     mean: torch.Tensor
     variance: torch.Tensor
     filled: torch.Tensor
     objective: float
+    offset: torch.Tensor
 
 
 def _start(model, observe: ObservationMap, observed: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
@@ -77,8 +83,38 @@ def checked_observations(observed, data_dim: int, dtype, device, *, alone: str |
     return observed, seen
 
 
+def sequence_offset(observed: torch.Tensor, seen: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+    """A new sequence's offset ``b (D,)`` from a model's mean ``(T, D)``: each channel's residual
+    ``r_td = y_td - mean_td`` averaged over its observed entries, shrunk towards zero.
+
+    The model: ``y_td = mean_td + b_d + e_td`` with ``b_d ~ N(0, rho s_d^2)`` and ``e_td ~ N(0, s_d^2)``.
+    ``b_d``'s posterior mean is ``rbar_d n_d rho / (n_d rho + 1)`` for the ``n_d`` observed entries of
+    channel ``d``; ``s_d^2`` is their sample variance, and the offset-to-noise ratio ``rho`` is shared
+    by the channels and estimated from all of them (empirical Bayes: ``E[rbar_d^2 / s_d^2] = rho + 1/n_d``).
+    A channel seen once or never gets no offset (nothing to tell its offset from its noise).
+
+    Args:
+        observed: ``(T, D)``, any values where ``seen`` is False; ``seen (T, D)`` bool.
+        mean: the model's reconstruction ``(T, D)`` at the fitted latents.
+    """
+    weight = seen.to(mean.dtype)
+    count = weight.sum(0)  # (D,)
+    residual = torch.where(seen, observed - mean, torch.zeros((), dtype=mean.dtype, device=mean.device))
+    usable = count >= 2
+    offset = torch.zeros_like(count)
+    if not bool(usable.any()):
+        return offset
+    n = count[usable]
+    average = residual[:, usable].sum(0) / n
+    spread = (((residual[:, usable] - average) ** 2) * weight[:, usable]).sum(0) / (n - 1)
+    spread = spread.clamp_min(torch.finfo(mean.dtype).tiny)
+    ratio = ((average ** 2 / spread) - 1.0 / n).mean().clamp_min(0.0)
+    offset[usable] = average * (n * ratio) / (n * ratio + 1.0)
+    return offset
+
+
 def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int = 20,
-                        iterations: int = 50, start=None) -> Reconstruction:
+                        iterations: int = 50, start=None, offset: bool = False) -> Reconstruction:
     """Fill the missing (NaN) entries of ``observed (T, D)`` with ``model`` (module docstring).
 
     Args:
@@ -88,6 +124,7 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
         dynamics: include the one-step dynamics density (``False``: each frame on its own).
         rounds, iterations: L-BFGS rounds and iterations per round.
         start: initial latents ``(T, q)``; default each frame's best training latent (module docstring).
+        offset: add the sequence's offset (:func:`sequence_offset`) to the filled entries.
     Raises:
         ValueError: wrong shape, no observed entry at all, or a frame with nothing observed
             and ``dynamics=False``.
@@ -138,5 +175,6 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
             break
     final = latents.detach()
     mean, variance = observe(final)
-    filled = torch.where(seen, observed, mean)
-    return Reconstruction(final, mean, variance, filled, float(objective().detach()))
+    shift = sequence_offset(observed, seen, mean) if offset else torch.zeros_like(mean[0])
+    filled = torch.where(seen, observed, mean + shift)
+    return Reconstruction(final, mean, variance, filled, float(objective().detach()), shift)

@@ -84,3 +84,25 @@ def test_each_frame_fits_its_observed_entries_better_than_its_start(setting):
         return float(np.abs(result.mean.numpy()[seen] - new[seen]).mean())
     assert misfit(fitted) < 0.9 * misfit(start)
     assert fitted.objective < start.objective
+
+
+def test_a_shifted_sequence_gets_its_shift_back(setting):
+    """A new sequence off the training manifold by a constant per channel (the shift is ours, so the
+    truth is known): its fully observed first half shows the shift, and the hidden entries with the
+    offset are far closer than without it."""
+    model, _, new = setting
+    shift = np.array([0.0, 0.3, 0.0, 0.0, -0.25, 0.1])
+    moved = new + shift
+    hidden = [1, 4]
+    observed = moved.copy()
+    observed[20:, hidden] = np.nan
+    plain = reconstruct_missing(model, observed, dynamics=False)
+    shifted = reconstruct_missing(model, observed, dynamics=False, offset=True)
+    assert torch.count_nonzero(plain.offset) == 0
+    # most of it: the latents of the fully observed frames take up part of the shift (about a fifth here)
+    np.testing.assert_allclose(shifted.offset.numpy()[hidden], shift[hidden], atol=0.1)
+    error = np.abs(shifted.filled.numpy()[20:, hidden] - moved[20:, hidden]).mean()
+    before = np.abs(plain.filled.numpy()[20:, hidden] - moved[20:, hidden]).mean()
+    assert error < 0.5 * before
+    np.testing.assert_array_equal(shifted.filled.numpy()[:20], moved[:20])
+    np.testing.assert_array_equal(shifted.latents.numpy(), plain.latents.numpy())  # the latents do not move

@@ -11,7 +11,8 @@ the inducing outputs, ``q(u) = N(m, Sigma)`` (fixed):
                         + a_d' Psi2_t a_d - (psi1_t . a_d)^2] + const,
 
 ``a_d = K_MM^-1 m_d = beta (K_MM + beta Psi2)^-1 Psi1' y_d``. A missing entry is the predictive
-mean ``psi1(q(x_t)) . a_d`` (plus the data mean).
+mean ``psi1(q(x_t)) . a_d`` (plus the data mean), and with ``offset=True`` the sequence's offset from
+it (:func:`torch_gpdm.reconstruct.sequence_offset`).
 
 Why mean-field and why from the per-frame fit (CMU-35, q = 6, M = 100): VGPDS's own family for a new
 sequence (``mubar``/``lambda`` of :mod:`.temporal`, started from each frame's nearest training latent)
@@ -28,7 +29,7 @@ from dataclasses import dataclass
 import torch
 
 from ..lbfgs import LBFGS, GuardedClosure
-from ..reconstruct import checked_observations
+from ..reconstruct import checked_observations, sequence_offset
 from .psi import rbf_psi_statistics
 from .temporal import mean_field_kl
 
@@ -77,14 +78,16 @@ class VGPDSPredictor:
 @dataclass
 class VGPDSReconstruction:
     """``means``/``variances (T, q)`` of the new frames' ``q(X*)``; ``mean (T, D)`` the predictive
-    mean; ``filled (T, D)`` the input with its missing entries replaced by ``mean``; ``objective``
-    the final negative bound (without constants)."""
+    mean; ``filled (T, D)`` the input with its missing entries replaced by ``mean + offset``;
+    ``objective`` the final negative bound (without constants); ``offset (D,)`` the sequence's
+    offset (zeros unless asked for)."""
 
     means: torch.Tensor
     variances: torch.Tensor
     mean: torch.Tensor
     filled: torch.Tensor
     objective: float
+    offset: torch.Tensor
 
 
 def _fit_latents(predictor, centred, seen, means, log_variances, divergence, iterations):
@@ -107,7 +110,7 @@ def _standard_normal_kl(means, log_variances):
 
 
 def reconstruct_missing(model, observed, *, temporal: bool = True, iterations: int = 500,
-                        start=None) -> VGPDSReconstruction:
+                        start=None, offset: bool = False) -> VGPDSReconstruction:
     """Fill the NaN entries of ``observed (T, D)`` (one new sequence) with ``model`` (module docstring).
 
     Args:
@@ -116,6 +119,8 @@ def reconstruct_missing(model, observed, *, temporal: bool = True, iterations: i
         iterations: L-BFGS iterations of each fit.
         start: initial latent means ``(T, q)``; default each frame's training frame nearest over
             its observed entries (VGPDS's initialisation).
+        offset: add the sequence's offset from the model
+            (:func:`torch_gpdm.reconstruct.sequence_offset`) to the filled entries.
     """
     dtype, device = model.Y.dtype, model.Y.device
     observed, seen = checked_observations(observed, model.data_dim, dtype, device,
@@ -147,4 +152,5 @@ def reconstruct_missing(model, observed, *, temporal: bool = True, iterations: i
     variances = torch.exp(log_variances)
     with torch.no_grad():
         mean = predictor.mean(means, variances)
-    return VGPDSReconstruction(means, variances, mean, torch.where(seen, observed, mean), value)
+    shift = sequence_offset(observed, seen, mean) if offset else torch.zeros_like(mean[0])
+    return VGPDSReconstruction(means, variances, mean, torch.where(seen, observed, mean + shift), value, shift)

@@ -91,6 +91,26 @@ def test_fit_raises_the_bound_and_reconstructs_hidden_columns(fitted):
         np.testing.assert_array_equal(result.filled.numpy()[:20], test[:20])  # observed entries kept
 
 
+def test_a_shifted_sequence_gets_its_shift_back(fitted):
+    """A new sequence moved off the training curve by a known constant per channel: with the offset,
+    its hidden entries come back closer, and the offset goes the shift's way. Only part of the way:
+    the fully observed frames' latents take up some of the shift (here about half)."""
+    model, _, rng = fitted
+    shift = np.array([0.0, 0.0, 0.4, 0.0, -0.3, 0.0])
+    moved = _curve(40, 2.3, rng) + shift
+    observed = moved.copy()
+    hidden = [2, 4]
+    observed[20:, hidden] = np.nan
+    plain = reconstruct_missing(model, observed, iterations=200)
+    shifted = reconstruct_missing(model, observed, iterations=200, offset=True)
+    share = shifted.offset.numpy()[hidden] / shift[hidden]
+    assert np.all((share > 0.3) & (share < 1.2)), share
+    error = np.sqrt(np.mean((shifted.filled.numpy()[20:, hidden] - moved[20:, hidden]) ** 2))
+    before = np.sqrt(np.mean((plain.filled.numpy()[20:, hidden] - moved[20:, hidden]) ** 2))
+    assert error < 0.7 * before, (error, before)
+    np.testing.assert_array_equal(shifted.filled.numpy()[:20], moved[:20])
+
+
 def test_checkpoint_round_trip_is_exact(fitted, tmp_path):
     model, _, rng = fitted
     path = model.save(tmp_path / "vgpds.pt", metadata={"note": "curve"})
