@@ -12,10 +12,15 @@ in the benchmark's column order. ``--vgpds`` adds VGPDS (:mod:`torch_gpdm.variat
 latents integrated out under a temporal GP prior) with the test frames' latents inferred per frame
 and then under the temporal prior, for each of ``--vgpds-seeds`` and their ensemble; with ``--save``
 each model's entries (the second's) go to ``vgpds_seed{S}_leg.npy`` and ``vgpds_seed{S}_body.npy``,
-and the trained model to ``vgpds_seed{S}.pt``.
+and the trained model to ``vgpds_seed{S}.pt``; ``--vgpds-load DIR`` scores the models saved there
+instead of training them. Every reconstruction is also scored with the test sequence's offset from
+the model added (``offset``: :func:`torch_gpdm.reconstruct.sequence_offset`, from the residuals on
+the observed entries, so for a hidden column from its 62 context frames); with ``--save`` those
+entries go to ``{name}_offset.npy`` beside the others.
 
     python benchmarks/bench_cmu35_missing.py [--rounds 50] [--inducing 200 0] [--save DIR]
-        [--vgpds [--vgpds-latent-dim 6] [--vgpds-inducing 100] [--vgpds-iterations 1000] [--vgpds-seeds 0 2]]
+        [--vgpds [--vgpds-latent-dim 6] [--vgpds-inducing 100] [--vgpds-iterations 1000] [--vgpds-seeds 0 2]
+         [--vgpds-load DIR]]
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ from torch_gpdm.datasets.cmu35 import (
     nearest_neighbour,
 )
 from torch_gpdm.files import atomic_write
-from torch_gpdm.reconstruct import reconstruct_missing
+from torch_gpdm.reconstruct import reconstruct_missing, sequence_offset
 from torch_gpdm.variational import VGPDS
 from torch_gpdm.variational import reconstruct_missing as vgpds_reconstruct
 
@@ -66,9 +71,18 @@ def main() -> None:
     parser.add_argument("--vgpds-seeds", type=int, nargs="+", default=[0],
                         help="seeds of the inducing inputs' subsets: one model each, and with several, the rows of "
                              "their ensemble (the hidden entries averaged over the models)")
+    parser.add_argument("--vgpds-load", type=Path,
+                        help="score the models vgpds_seed{S}.pt saved in this folder (by --save) instead of training")
     args = parser.parse_args()
     if min(args.vgpds_latent_dim, args.vgpds_inducing, args.vgpds_iterations) < 1:
         parser.error("--vgpds-latent-dim, --vgpds-inducing and --vgpds-iterations must be >= 1")
+    if args.vgpds_load is not None:
+        missing = [str(_vgpds_path(args.vgpds_load, seed)) for seed in args.vgpds_seeds
+                   if not _vgpds_path(args.vgpds_load, seed).is_file()]
+        if missing:
+            parser.error(f"--vgpds-load: no saved model {', '.join(missing)}")
+        if args.save is not None and args.save.resolve() == args.vgpds_load.resolve():
+            parser.error("--save must not be the --vgpds-load folder (it would write over the models it reads)")
     torch.set_default_dtype(torch.float64)
     bench = load_cmu35(require(SHARED_DATA / "cmu_mocap_walk" / "cmu35WalkJog.mat").parent)
     truth = bench.test[FIRST_HIDDEN_ROW:]
@@ -110,50 +124,72 @@ def main() -> None:
             # each frame's latent fitted on its own, then (from there) under the dynamics as well
             per_frame = reconstruct_missing(result.model, observed, dynamics=False)
             with_dynamics = reconstruct_missing(result.model, observed, start=per_frame.latents)
+            seconds = round(time.perf_counter() - began, 1)
             for how, reconstruction in (("per frame", per_frame), ("with dynamics", with_dynamics)):
-                filled = reconstruction.filled.numpy()
-                predicted = filled[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
-                errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
-                best = min(v[part][0] for k, v in PUBLISHED.items())
-                emit(NAME, method=label, latents=how, part=part, SC=round(errors["SC"], 3), RA=round(errors["RA"], 3),
-                     target_SC=best, met=bool(errors["SC"] <= best), balance=balance,
-                     objective=round(reconstruction.objective, 2), seconds=round(time.perf_counter() - began, 1))
-                if args.save and index == 0 and how == "with dynamics":
-                    _save(args.save / f"{part}.npy", predicted)
+                for offset, predicted in _hidden_entries(reconstruction.mean, observed, hidden, mean, sd):
+                    errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+                    best = min(v[part][0] for k, v in PUBLISHED.items())
+                    emit(NAME, method=label, latents=how, offset=offset, part=part, SC=round(errors["SC"], 3),
+                         RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best), balance=balance,
+                         objective=round(reconstruction.objective, 2), seconds=seconds)
+                    if args.save and index == 0 and how == "with dynamics":
+                        _save(args.save / (f"{part}_offset.npy" if offset else f"{part}.npy"), predicted)
 
     if args.vgpds:
         filled = {seed: run_vgpds(args, bench, truth, seed) for seed in args.vgpds_seeds}
         if len(filled) > 1:
             label = f"VGPDS q={args.vgpds_latent_dim} (M={args.vgpds_inducing}), ensemble of seeds {args.vgpds_seeds}"
-            for part, hidden in HIDDEN.items():
-                for how in ("per frame", "under the temporal prior"):
-                    predicted = np.mean([entries[part, how] for entries in filled.values()], axis=0)
-                    errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
-                    best = min(v[part][0] for v in PUBLISHED.values())
-                    emit(NAME, method=label, latents=how, part=part, SC=round(errors["SC"], 3),
-                         RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best))
+            for key in next(iter(filled.values())):
+                part, how, offset = key
+                hidden = HIDDEN[part]
+                predicted = np.mean([entries[key] for entries in filled.values()], axis=0)
+                errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+                best = min(v[part][0] for v in PUBLISHED.values())
+                emit(NAME, method=label, latents=how, offset=offset, part=part, SC=round(errors["SC"], 3),
+                     RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best))
 
 
 def _save(path: Path, values: np.ndarray) -> None:
     atomic_write(path, lambda stream: np.save(stream, values))
 
 
+def _vgpds_path(folder: Path, seed: int) -> Path:
+    return folder / f"vgpds_seed{seed}.pt"
+
+
+def _hidden_entries(model_mean, observed: np.ndarray, hidden, mean, sd):
+    """``(offset, entries)`` for a reconstruction's model mean ``(T, D)`` (standardised): the hidden
+    entries of the test rows, radians, without and with the sequence's offset."""
+    observed = torch.as_tensor(observed, dtype=model_mean.dtype)
+    seen = torch.isfinite(observed)
+    shift = sequence_offset(observed, seen, model_mean)
+    for offset, values in ((False, model_mean), (True, model_mean + shift)):
+        yield offset, values.numpy()[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
+
+
 def run_vgpds(args, bench, truth, seed: int) -> dict:
-    """Train VGPDS on the standardised training sequences and score both test-time inferences;
-    returns the hidden entries ``{(part, how): (62, |hidden|)}``, radians."""
+    """Train VGPDS on the standardised training sequences (or load it) and score both test-time inferences;
+    returns the hidden entries ``{(part, how, offset): (62, |hidden|)}``, radians."""
     mean, sd = bench.mean, bench.sd
-    label = f"VGPDS q={args.vgpds_latent_dim} (M={args.vgpds_inducing}, seed {seed})"
     began = time.perf_counter()
-    model = VGPDS([torch.as_tensor((s - mean) / sd) for s in bench.train], latent_dim=args.vgpds_latent_dim,
-                  inducing=args.vgpds_inducing, temporal_lengthscale=args.vgpds_temporal_lengthscale,
-                  seed=seed)
-    history = model.fit(args.vgpds_iterations, fixed_noise_iterations=args.vgpds_fixed_noise)
-    emit(NAME, stage="train", method=label, frames=model.n_frames, evaluations=history.evaluations,
-         bound=round(history.bound[-1], 1), seconds=round(time.perf_counter() - began, 1),
-         lengthscales=[round(v, 2) for v in torch.exp(model.log_lengthscales).tolist()],
-         temporal_lengthscale=round(float(torch.exp(model.log_temporal_lengthscale)), 2))
-    if args.save:
-        model.save(args.save / f"vgpds_seed{seed}.pt")
+    if args.vgpds_load is not None:
+        model = VGPDS.load(_vgpds_path(args.vgpds_load, seed))
+        label = f"VGPDS q={model.latent_dim} (M={model.inducing_inputs.shape[0]}, seed {seed}, loaded)"
+        with torch.no_grad():
+            bound = float(model.bound())
+        emit(NAME, stage="load", method=label, path=str(_vgpds_path(args.vgpds_load, seed)), bound=round(bound, 1))
+    else:
+        label = f"VGPDS q={args.vgpds_latent_dim} (M={args.vgpds_inducing}, seed {seed})"
+        model = VGPDS([torch.as_tensor((s - mean) / sd) for s in bench.train], latent_dim=args.vgpds_latent_dim,
+                      inducing=args.vgpds_inducing, temporal_lengthscale=args.vgpds_temporal_lengthscale,
+                      seed=seed)
+        history = model.fit(args.vgpds_iterations, fixed_noise_iterations=args.vgpds_fixed_noise)
+        emit(NAME, stage="train", method=label, frames=model.n_frames, evaluations=history.evaluations,
+             bound=round(history.bound[-1], 1), seconds=round(time.perf_counter() - began, 1),
+             lengthscales=[round(v, 2) for v in torch.exp(model.log_lengthscales).tolist()],
+             temporal_lengthscale=round(float(torch.exp(model.log_temporal_lengthscale)), 2))
+        if args.save:
+            model.save(_vgpds_path(args.save, seed))
     standardised = (bench.test - mean) / sd
     entries = {}
     for part, hidden in HIDDEN.items():
@@ -161,15 +197,16 @@ def run_vgpds(args, bench, truth, seed: int) -> dict:
         observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
         for temporal, how in ((False, "per frame"), (True, "under the temporal prior")):
             began = time.perf_counter()
-            filled = vgpds_reconstruct(model, observed, temporal=temporal).filled.numpy()
-            predicted = filled[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
-            entries[part, how] = predicted
-            errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
-            best = min(v[part][0] for v in PUBLISHED.values())
-            emit(NAME, method=label, latents=how, part=part, SC=round(errors["SC"], 3), RA=round(errors["RA"], 3),
-                 target_SC=best, met=bool(errors["SC"] <= best), seconds=round(time.perf_counter() - began, 1))
-            if args.save and temporal:
-                _save(args.save / f"vgpds_seed{seed}_{part}.npy", predicted)
+            reconstruction = vgpds_reconstruct(model, observed, temporal=temporal)
+            seconds = round(time.perf_counter() - began, 1)
+            for offset, predicted in _hidden_entries(reconstruction.mean, observed, hidden, mean, sd):
+                entries[part, how, offset] = predicted
+                errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+                best = min(v[part][0] for v in PUBLISHED.values())
+                emit(NAME, method=label, latents=how, offset=offset, part=part, SC=round(errors["SC"], 3),
+                     RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best), seconds=seconds)
+                if args.save and temporal:
+                    _save(args.save / f"vgpds_seed{seed}_{part}{'_offset' if offset else ''}.npy", predicted)
     return entries
 
 
