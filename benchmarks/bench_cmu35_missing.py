@@ -44,7 +44,7 @@ from torch_gpdm.datasets.cmu35 import (
     nearest_neighbour,
 )
 from torch_gpdm.files import atomic_write
-from torch_gpdm.reconstruct import reconstruct_missing, sequence_offset
+from torch_gpdm.reconstruct import reconstruct_missing
 from torch_gpdm.variational import VGPDS
 from torch_gpdm.variational import reconstruct_missing as vgpds_reconstruct
 
@@ -122,31 +122,26 @@ def main() -> None:
             observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
             began = time.perf_counter()
             # each frame's latent fitted on its own, then (from there) under the dynamics as well
-            per_frame = reconstruct_missing(result.model, observed, dynamics=False)
-            with_dynamics = reconstruct_missing(result.model, observed, start=per_frame.latents)
+            per_frame = reconstruct_missing(result.model, observed, dynamics=False, offset=True)
+            with_dynamics = reconstruct_missing(result.model, observed, start=per_frame.latents, offset=True)
             seconds = round(time.perf_counter() - began, 1)
             for how, reconstruction in (("per frame", per_frame), ("with dynamics", with_dynamics)):
-                for offset, predicted in _hidden_entries(reconstruction.mean, observed, hidden, mean, sd):
-                    errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
-                    best = min(v[part][0] for k, v in PUBLISHED.items())
-                    emit(NAME, method=label, latents=how, offset=offset, part=part, SC=round(errors["SC"], 3),
-                         RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best), balance=balance,
-                         objective=round(reconstruction.objective, 2), seconds=seconds)
+                for offset, predicted in _hidden_entries(reconstruction, hidden, mean, sd):
+                    _emit_scores(bench, truth, part, predicted, method=label, latents=how, offset=offset,
+                                 balance=balance, objective=round(reconstruction.objective, 2), seconds=seconds)
                     if args.save and index == 0 and how == "with dynamics":
                         _save(args.save / (f"{part}_offset.npy" if offset else f"{part}.npy"), predicted)
 
     if args.vgpds:
         filled = {seed: run_vgpds(args, bench, truth, seed) for seed in args.vgpds_seeds}
         if len(filled) > 1:
-            label = f"VGPDS q={args.vgpds_latent_dim} (M={args.vgpds_inducing}), ensemble of seeds {args.vgpds_seeds}"
+            settings = ("loaded" if args.vgpds_load is not None
+                        else f"q={args.vgpds_latent_dim}, M={args.vgpds_inducing}")
+            label = f"VGPDS ({settings}), ensemble of seeds {args.vgpds_seeds}"
             for key in next(iter(filled.values())):
                 part, how, offset = key
-                hidden = HIDDEN[part]
                 predicted = np.mean([entries[key] for entries in filled.values()], axis=0)
-                errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
-                best = min(v[part][0] for v in PUBLISHED.values())
-                emit(NAME, method=label, latents=how, offset=offset, part=part, SC=round(errors["SC"], 3),
-                     RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best))
+                _emit_scores(bench, truth, part, predicted, method=label, latents=how, offset=offset)
 
 
 def _save(path: Path, values: np.ndarray) -> None:
@@ -157,14 +152,22 @@ def _vgpds_path(folder: Path, seed: int) -> Path:
     return folder / f"vgpds_seed{seed}.pt"
 
 
-def _hidden_entries(model_mean, observed: np.ndarray, hidden, mean, sd):
-    """``(offset, entries)`` for a reconstruction's model mean ``(T, D)`` (standardised): the hidden
-    entries of the test rows, radians, without and with the sequence's offset."""
-    observed = torch.as_tensor(observed, dtype=model_mean.dtype)
-    seen = torch.isfinite(observed)
-    shift = sequence_offset(observed, seen, model_mean)
-    for offset, values in ((False, model_mean), (True, model_mean + shift)):
+def _hidden_entries(reconstruction, hidden, mean, sd):
+    """``(offset, entries)``: the hidden entries of the test rows (radians) of a reconstruction made
+    with ``offset=True``, without and with the sequence's offset (it leaves the latents as they are)."""
+    model_mean = reconstruction.mean
+    for offset, values in ((False, model_mean), (True, model_mean + reconstruction.offset)):
         yield offset, values.numpy()[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
+
+
+def _emit_scores(bench, truth, part: str, predicted: np.ndarray, **fields) -> None:
+    """One JSON row: SC and RA of ``predicted`` (the hidden entries of ``part``, radians) against
+    ``truth``, and whether SC meets the best published row."""
+    hidden = HIDDEN[part]
+    errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
+    best = min(v[part][0] for v in PUBLISHED.values())
+    emit(NAME, **fields, part=part, SC=round(errors["SC"], 3), RA=round(errors["RA"], 3), target_SC=best,
+         met=bool(errors["SC"] <= best))
 
 
 def run_vgpds(args, bench, truth, seed: int) -> dict:
@@ -197,14 +200,11 @@ def run_vgpds(args, bench, truth, seed: int) -> dict:
         observed[FIRST_HIDDEN_ROW:, hidden] = np.nan
         for temporal, how in ((False, "per frame"), (True, "under the temporal prior")):
             began = time.perf_counter()
-            reconstruction = vgpds_reconstruct(model, observed, temporal=temporal)
+            reconstruction = vgpds_reconstruct(model, observed, temporal=temporal, offset=True)
             seconds = round(time.perf_counter() - began, 1)
-            for offset, predicted in _hidden_entries(reconstruction.mean, observed, hidden, mean, sd):
+            for offset, predicted in _hidden_entries(reconstruction, hidden, mean, sd):
                 entries[part, how, offset] = predicted
-                errors = angle_errors(truth[:, hidden], predicted, hidden, bench.scale)
-                best = min(v[part][0] for v in PUBLISHED.values())
-                emit(NAME, method=label, latents=how, offset=offset, part=part, SC=round(errors["SC"], 3),
-                     RA=round(errors["RA"], 3), target_SC=best, met=bool(errors["SC"] <= best), seconds=seconds)
+                _emit_scores(bench, truth, part, predicted, method=label, latents=how, offset=offset, seconds=seconds)
                 if args.save and temporal:
                     _save(args.save / f"vgpds_seed{seed}_{part}{'_offset' if offset else ''}.npy", predicted)
     return entries

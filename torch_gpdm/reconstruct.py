@@ -28,7 +28,7 @@ import torch
 
 from .predict import ObservationMap
 
-__all__ = ["Reconstruction", "checked_observations", "reconstruct_missing", "sequence_offset"]
+__all__ = ["Reconstruction", "checked_observations", "fill_missing", "reconstruct_missing", "sequence_offset"]
 
 
 @dataclass
@@ -113,6 +113,14 @@ def sequence_offset(observed: torch.Tensor, seen: torch.Tensor, mean: torch.Tens
     return offset
 
 
+def fill_missing(observed: torch.Tensor, seen: torch.Tensor, mean: torch.Tensor,
+                 offset: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """``observed (T, D)`` with its unseen entries replaced by the model's ``mean (T, D)``, plus the
+    sequence's offset when ``offset`` (:func:`sequence_offset`; zeros otherwise): ``(filled, offset (D,))``."""
+    shift = sequence_offset(observed, seen, mean) if offset else torch.zeros_like(mean[0])
+    return torch.where(seen, observed, mean + shift), shift
+
+
 def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int = 20,
                         iterations: int = 50, start=None, offset: bool = False) -> Reconstruction:
     """Fill the missing (NaN) entries of ``observed (T, D)`` with ``model`` (module docstring).
@@ -175,6 +183,5 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
             break
     final = latents.detach()
     mean, variance = observe(final)
-    shift = sequence_offset(observed, seen, mean) if offset else torch.zeros_like(mean[0])
-    filled = torch.where(seen, observed, mean + shift)
+    filled, shift = fill_missing(observed, seen, mean, offset)
     return Reconstruction(final, mean, variance, filled, float(objective().detach()), shift)

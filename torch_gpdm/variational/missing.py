@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import torch
 
 from ..lbfgs import LBFGS, GuardedClosure
-from ..reconstruct import checked_observations, sequence_offset
+from ..reconstruct import checked_observations, fill_missing
 from .psi import rbf_psi_statistics
 from .temporal import mean_field_kl
 
@@ -152,5 +152,5 @@ def reconstruct_missing(model, observed, *, temporal: bool = True, iterations: i
     variances = torch.exp(log_variances)
     with torch.no_grad():
         mean = predictor.mean(means, variances)
-    shift = sequence_offset(observed, seen, mean) if offset else torch.zeros_like(mean[0])
-    return VGPDSReconstruction(means, variances, mean, torch.where(seen, observed, mean + shift), value, shift)
+    filled, shift = fill_missing(observed, seen, mean, offset)
+    return VGPDSReconstruction(means, variances, mean, filled, value, shift)
