@@ -16,11 +16,14 @@ and the trained model to ``vgpds_seed{S}.pt``; ``--vgpds-load DIR`` scores the m
 instead of training them. Every reconstruction is also scored with the test sequence's offset from
 the model added (``offset``: :func:`torch_gpdm.reconstruct.sequence_offset`, from the residuals on
 the observed entries, so for a hidden column from its 62 context frames); with ``--save`` those
-entries go to ``{name}_offset.npy`` beside the others.
+entries go to ``{name}_offset.npy`` beside the others. With several seeds and ``--vgpds-validate``,
+each model is also scored on a validation the task allows (its columns hidden from test row 32 on,
+scored on rows 32-62, which are observed), and two more rows choose by it: the seed with the best
+validation SC, and the seeds weighted by 1 / validation SC.
 
     python benchmarks/bench_cmu35_missing.py [--rounds 50] [--inducing 200 0] [--save DIR]
         [--vgpds [--vgpds-latent-dim 6] [--vgpds-inducing 100] [--vgpds-iterations 1000] [--vgpds-seeds 0 2]
-         [--vgpds-load DIR]]
+         [--vgpds-load DIR] [--vgpds-validate]]
 """
 
 from __future__ import annotations
@@ -71,6 +74,9 @@ def main() -> None:
     parser.add_argument("--vgpds-seeds", type=int, nargs="+", default=[0],
                         help="seeds of the inducing inputs' subsets: one model each, and with several, the rows of "
                              "their ensemble (the hidden entries averaged over the models)")
+    parser.add_argument("--vgpds-validate", action="store_true",
+                        help="with several seeds, also the rows that choose among them by a validation on the test "
+                             "sequence's observed rows")
     parser.add_argument("--vgpds-load", type=Path,
                         help="score the models vgpds_seed{S}.pt saved in this folder (by --save) instead of training")
     args = parser.parse_args()
@@ -133,15 +139,17 @@ def main() -> None:
                         _save(args.save / (f"{part}_offset.npy" if offset else f"{part}.npy"), predicted)
 
     if args.vgpds:
-        filled = {seed: run_vgpds(args, bench, truth, seed) for seed in args.vgpds_seeds}
-        if len(filled) > 1:
+        runs = {seed: run_vgpds(args, bench, truth, seed) for seed in args.vgpds_seeds}
+        if len(runs) > 1:
             settings = ("loaded" if args.vgpds_load is not None
                         else f"q={args.vgpds_latent_dim}, M={args.vgpds_inducing}")
             label = f"VGPDS ({settings}), ensemble of seeds {args.vgpds_seeds}"
-            for key in next(iter(filled.values())):
+            for key in next(iter(runs.values()))[0]:
                 part, how, offset = key
-                predicted = np.mean([entries[key] for entries in filled.values()], axis=0)
+                predicted = np.mean([entries[key] for entries, _ in runs.values()], axis=0)
                 _emit_scores(bench, truth, part, predicted, method=label, latents=how, offset=offset)
+            if args.vgpds_validate:
+                _emit_validated(bench, truth, runs, settings)
 
 
 def _save(path: Path, values: np.ndarray) -> None:
@@ -170,9 +178,39 @@ def _emit_scores(bench, truth, part: str, predicted: np.ndarray, **fields) -> No
          met=bool(errors["SC"] <= best))
 
 
-def run_vgpds(args, bench, truth, seed: int) -> dict:
+def _emit_validated(bench, truth, runs: dict, settings: str) -> None:
+    """The rows of the models chosen by their validation SC (:func:`_validation_sc`), per part: the single
+    best model, and all of them averaged with weights 1 / validation SC."""
+    for part in HIDDEN:
+        key = (part, "under the temporal prior", True)
+        scores = {seed: validation[part] for seed, (_, validation) in runs.items()}
+        best = min(scores, key=scores.get)
+        weights = {seed: 1.0 / score for seed, score in scores.items()}
+        weighted = sum(weights[seed] * entries[key] for seed, (entries, _) in runs.items()) / sum(weights.values())
+        validation = {str(seed): round(score, 3) for seed, score in scores.items()}
+        for label, predicted in ((f"the seed with the best validation SC ({best})", runs[best][0][key]),
+                                 ("seeds weighted by 1 / validation SC", weighted)):
+            _emit_scores(bench, truth, part, predicted, method=f"VGPDS ({settings}), {label}", latents=key[1],
+                         offset=True, validation_SC=validation)
+
+
+def _validation_sc(model, standardised: np.ndarray, part: str, bench) -> float:
+    """SC of ``model`` on the test sequence's own observed rows: the part's columns hidden from row
+    ``FIRST_HIDDEN_ROW // 2`` on, reconstructed by the benchmark's inference (temporal prior, offset), and
+    scored on the context rows among them, whose truth is observed. Uses nothing the task hides."""
+    hidden, first = HIDDEN[part], FIRST_HIDDEN_ROW // 2
+    observed = standardised.copy()
+    observed[first:, hidden] = np.nan
+    reconstruction = vgpds_reconstruct(model, observed, temporal=True, offset=True)
+    filled = (reconstruction.mean + reconstruction.offset).numpy()[first:FIRST_HIDDEN_ROW]
+    predicted = filled[:, hidden] * bench.sd[hidden] + bench.mean[hidden]
+    return angle_errors(bench.test[first:FIRST_HIDDEN_ROW][:, hidden], predicted, hidden, bench.scale)["SC"]
+
+
+def run_vgpds(args, bench, truth, seed: int) -> tuple[dict, dict]:
     """Train VGPDS on the standardised training sequences (or load it) and score both test-time inferences;
-    returns the hidden entries ``{(part, how, offset): (62, |hidden|)}``, radians."""
+    returns the hidden entries ``{(part, how, offset): (62, |hidden|)}``, radians, and with several seeds the
+    validation SC of each part with ``--vgpds-validate`` (:func:`_validation_sc`; else empty)."""
     mean, sd = bench.mean, bench.sd
     began = time.perf_counter()
     if args.vgpds_load is not None:
@@ -190,7 +228,7 @@ def run_vgpds(args, bench, truth, seed: int) -> dict:
         emit(NAME, stage="train", method=label, frames=model.n_frames, evaluations=history.evaluations,
              bound=round(history.bound[-1], 1), seconds=round(time.perf_counter() - began, 1),
              lengthscales=[round(v, 2) for v in torch.exp(model.log_lengthscales).tolist()],
-             temporal_lengthscale=round(float(torch.exp(model.log_temporal_lengthscale)), 2))
+             temporal_lengthscale=round(float(torch.exp(model.log_temporal_lengthscale.detach())), 2))
         if args.save:
             model.save(_vgpds_path(args.save, seed))
     standardised = (bench.test - mean) / sd
@@ -207,7 +245,12 @@ def run_vgpds(args, bench, truth, seed: int) -> dict:
                 _emit_scores(bench, truth, part, predicted, method=label, latents=how, offset=offset, seconds=seconds)
                 if args.save and temporal:
                     _save(args.save / f"vgpds_seed{seed}_{part}{'_offset' if offset else ''}.npy", predicted)
-    return entries
+    validation = {}
+    if args.vgpds_validate and len(args.vgpds_seeds) > 1:
+        for part in HIDDEN:
+            validation[part] = _validation_sc(model, standardised, part, bench)
+            emit(NAME, stage="validation", method=label, part=part, validation_SC=round(validation[part], 3))
+    return entries, validation
 
 
 if __name__ == "__main__":

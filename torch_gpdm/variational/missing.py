@@ -19,11 +19,13 @@ sequence (``mubar``/``lambda`` of :mod:`.temporal`, started from each frame's ne
 gave leg 13.9 / body 34.6; started from the per-frame fit, 8.4 / 14.4; the mean-field family from the
 per-frame fit 7.2 / 11.2 (per frame alone: 7.9 / 12.8). ``K_t`` is near singular over a long
 sequence, and ``mubar = K_t^-1 mu`` makes that family's optimisation ill-conditioned; the mean-field
-family keeps ``mu`` itself as the free parameter.
+family keeps ``mu`` itself as the free parameter. Under the temporal prior that fit is still ill-conditioned
+in ``mu`` (the KL's ``mu' K_t^-1 mu``), so it runs in whitened coordinates ``mu = L z``, ``K_t = L L'``.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import torch
@@ -31,9 +33,11 @@ import torch
 from ..lbfgs import LBFGS, GuardedClosure
 from ..reconstruct import checked_observations, fill_missing
 from .psi import rbf_psi_statistics
-from .temporal import mean_field_kl
+from .temporal import whitened_mean_field_kl
 
 __all__ = ["VGPDSPredictor", "VGPDSReconstruction", "reconstruct_missing"]
+
+log = logging.getLogger(__name__)
 
 
 class VGPDSPredictor:
@@ -90,33 +94,38 @@ class VGPDSReconstruction:
     offset: torch.Tensor
 
 
-def _fit_latents(predictor, centred, seen, means, log_variances, divergence, iterations):
-    """Minimise ``expected_misfit + divergence(means, log_variances)`` over both ``(T, q)``."""
-    means = means.detach().clone().requires_grad_(True)
+def _fit_latents(predictor, centred, seen, free, log_variances, divergence, iterations, to_means=None):
+    """Minimise ``expected_misfit + divergence(free, log_variances)`` over both ``(T, q)``, the latent
+    means being ``to_means(free)`` (default ``free`` itself)."""
+    free = free.detach().clone().requires_grad_(True)
     log_variances = log_variances.detach().clone().requires_grad_(True)
+    to_means = to_means or (lambda values: values)
 
     def objective():
-        return predictor.expected_misfit(means, torch.exp(log_variances), centred, seen) + divergence(
-            means, log_variances)
+        return predictor.expected_misfit(to_means(free), torch.exp(log_variances), centred, seen) + divergence(
+            free, log_variances)
 
-    optimiser = LBFGS([means, log_variances], max_iter=iterations, history_size=20, tolerance_grad=1e-10,
+    optimiser = LBFGS([free, log_variances], max_iter=iterations, history_size=20, tolerance_grad=1e-10,
                       tolerance_change=1e-13)
-    optimiser.step(GuardedClosure(objective, [means, log_variances]))
-    return means.detach(), log_variances.detach(), optimiser.value
+    optimiser.step(GuardedClosure(objective, [free, log_variances]))
+    if optimiser.iterations >= iterations:
+        log.info("the latents' fit stopped at its %d iterations, before converging", iterations)
+    return free.detach(), log_variances.detach(), optimiser.value
 
 
 def _standard_normal_kl(means, log_variances):
     return 0.5 * (torch.exp(log_variances) + means ** 2 - 1.0 - log_variances).sum()
 
 
-def reconstruct_missing(model, observed, *, temporal: bool = True, iterations: int = 500,
+def reconstruct_missing(model, observed, *, temporal: bool = True, iterations: int = 2000,
                         start=None, offset: bool = False) -> VGPDSReconstruction:
     """Fill the NaN entries of ``observed (T, D)`` (one new sequence) with ``model`` (module docstring).
 
     Args:
         temporal: after the per-frame fit, fit the sequence under the temporal prior (``False``: stop
             after the per-frame fit, which needs every frame to have an observed entry).
-        iterations: L-BFGS iterations of each fit.
+        iterations: the most L-BFGS iterations of each fit (on CMU-35 the temporal fit converges in
+            about 1700).
         start: initial latent means ``(T, q)``; default each frame's training frame nearest over
             its observed entries (VGPDS's initialisation).
         offset: add the sequence's offset from the model
@@ -145,10 +154,15 @@ def reconstruct_missing(model, observed, *, temporal: bool = True, iterations: i
     means, log_variances, value = _fit_latents(predictor, centred, seen, start, torch.log(start_variances),
                                                _standard_normal_kl, iterations)
     if temporal:
+        # Whitened, means = L z with K_t = L L': the prior term is ||z||^2, where in the means
+        # themselves it solves against the near-singular K_t and L-BFGS crawls (500 iterations left
+        # CMU-35's body objective at 9360 against 7314 after 3000).
         factor = torch.linalg.cholesky(model.temporal_prior(frames).detach())
-        means, log_variances, value = _fit_latents(
-            predictor, centred, seen, means, log_variances,
-            lambda m, v: mean_field_kl(m, v, factor), iterations)
+        whitened = torch.linalg.solve_triangular(factor, means, upper=False)
+        whitened, log_variances, value = _fit_latents(
+            predictor, centred, seen, whitened, log_variances,
+            lambda z, v: whitened_mean_field_kl(z, v, factor), iterations, to_means=lambda z: factor @ z)
+        means = factor @ whitened
     variances = torch.exp(log_variances)
     with torch.no_grad():
         mean = predictor.mean(means, variances)

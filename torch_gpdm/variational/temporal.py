@@ -23,7 +23,8 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["TEMPORAL_JITTER", "SequenceLayout", "mean_field_kl", "temporal_kernel", "temporal_posterior"]
+__all__ = ["TEMPORAL_JITTER", "SequenceLayout", "mean_field_kl", "temporal_kernel", "temporal_posterior",
+           "whitened_mean_field_kl"]
 
 
 class SequenceLayout:
@@ -94,9 +95,19 @@ def mean_field_kl(means: torch.Tensor, log_variances: torch.Tensor, factor: torc
     """``KL(N(means, diag(exp(log_variances))) || N(0, K_t))`` summed over the ``q`` columns of
     ``(T, q)``, with ``factor`` the lower Cholesky factor of ``K_t (T, T)``: the mean-field family, in
     which a new sequence's latents are inferred (:mod:`.missing`)."""
-    frames, dims = means.shape
+    return _mean_field_kl((means * torch.cholesky_solve(means, factor)).sum(), log_variances, factor)
+
+
+def whitened_mean_field_kl(whitened: torch.Tensor, log_variances: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    """:func:`mean_field_kl` at ``means = factor @ whitened`` (both ``(T, q)``): the same value, with the
+    quadratic term ``||whitened||^2`` instead of a solve against the near-singular ``K_t``."""
+    return _mean_field_kl((whitened ** 2).sum(), log_variances, factor)
+
+
+def _mean_field_kl(quadratic: torch.Tensor, log_variances: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    """The mean-field KL given its quadratic term ``mu' K_t^-1 mu`` (summed over the columns)."""
+    frames, dims = log_variances.shape
     inverse_diagonal = torch.diagonal(torch.cholesky_inverse(factor))  # diag(K_t^-1)
-    quadratic = (means * torch.cholesky_solve(means, factor)).sum()
     log_det = 2.0 * torch.log(torch.diagonal(factor)).sum()
     return 0.5 * ((inverse_diagonal[:, None] * torch.exp(log_variances)).sum() + quadratic - frames * dims
                   + dims * log_det - log_variances.sum())

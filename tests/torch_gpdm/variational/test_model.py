@@ -18,8 +18,10 @@ import torch
 from torch_gpdm import GPDM
 from torch_gpdm.errors import CheckpointError
 from torch_gpdm.variational import VGPDS, reconstruct_missing
+from torch_gpdm.variational.missing import VGPDSPredictor, _fit_latents
 from torch_gpdm.variational.model import collapsed_bound
 from torch_gpdm.variational.psi import InducingPairs, rbf_psi_statistics
+from torch_gpdm.variational.temporal import mean_field_kl
 
 
 def _kernel(a, b, lengthscales, variance):
@@ -109,6 +111,26 @@ def test_a_shifted_sequence_gets_its_shift_back(fitted):
     before = np.sqrt(np.mean((plain.filled.numpy()[20:, hidden] - moved[20:, hidden]) ** 2))
     assert error < 0.7 * before, (error, before)
     np.testing.assert_array_equal(shifted.filled.numpy()[:20], moved[:20])
+
+
+def test_the_temporal_fit_converges_where_the_plain_means_crawl(fitted):
+    """The sequence's fit under the temporal prior, in the means themselves (the objective the dense
+    formula of ``test_temporal`` checks), crawls: a solve against the near-singular ``K_t``. Whitened,
+    the default fit gets lower than the plain means do with 1.5x its iterations (on 120 frames: 754 against
+    974; the plain means need about 10,000 iterations to reach it)."""
+    model, _, _ = fitted
+    test = _curve(120, 2.3, np.random.default_rng(11))
+    observed = test.copy()
+    observed[60:, [2, 4]] = np.nan
+    whitened = reconstruct_missing(model, observed)
+    values = torch.as_tensor(observed)
+    seen = torch.isfinite(values)
+    centred = torch.where(seen, values - model.mean, torch.zeros((), dtype=values.dtype))
+    factor = torch.linalg.cholesky(model.temporal_prior(len(test)).detach())
+    per_frame = reconstruct_missing(model, observed, temporal=False)
+    _, _, plain = _fit_latents(VGPDSPredictor(model), centred, seen, per_frame.means, torch.log(per_frame.variances),
+                               lambda means, log_variances: mean_field_kl(means, log_variances, factor), 3000)
+    assert whitened.objective < plain, (whitened.objective, plain)
 
 
 def test_checkpoint_round_trip_is_exact(fitted, tmp_path):

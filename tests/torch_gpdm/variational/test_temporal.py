@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from torch_gpdm.variational.temporal import SequenceLayout, mean_field_kl, temporal_kernel, temporal_posterior
+from torch_gpdm.variational.temporal import (
+    SequenceLayout,
+    mean_field_kl,
+    temporal_kernel,
+    temporal_posterior,
+    whitened_mean_field_kl,
+)
 
 
 def _numpy_kernel(n, lengthscale, jitter):
@@ -54,6 +60,19 @@ def test_mean_field_kl_matches_the_dense_formula():
     factor = torch.linalg.cholesky(torch.as_tensor(K))
     assert float(mean_field_kl(torch.as_tensor(means), torch.as_tensor(log_variances), factor)) == pytest.approx(
         expected, rel=1e-11)
+
+
+def test_whitened_mean_field_kl_matches_the_dense_formula_at_the_unwhitened_means():
+    rng = np.random.default_rng(3)
+    whitened, log_variances = rng.normal(size=(7, 3)), rng.normal(size=(7, 3))
+    K = _numpy_kernel(7, 1.7, 1e-2)
+    means = np.linalg.cholesky(K) @ whitened
+    expected = sum(0.5 * (np.trace(np.linalg.solve(K, np.diag(np.exp(log_variances[:, d])))) - 7
+                          + means[:, d] @ np.linalg.solve(K, means[:, d]) + np.linalg.slogdet(K)[1]
+                          - log_variances[:, d].sum()) for d in range(3))
+    factor = torch.linalg.cholesky(torch.as_tensor(K))
+    value = whitened_mean_field_kl(torch.as_tensor(whitened), torch.as_tensor(log_variances), factor)
+    assert float(value) == pytest.approx(expected, rel=1e-11)
 
 
 def test_layout_rejects_empty_sequences():
