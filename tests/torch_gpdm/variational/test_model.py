@@ -116,8 +116,8 @@ def test_a_shifted_sequence_gets_its_shift_back(fitted):
 def test_the_temporal_fit_converges_where_the_plain_means_crawl(fitted):
     """The sequence's fit under the temporal prior, in the means themselves (the objective the dense
     formula of ``test_temporal`` checks), crawls: a solve against the near-singular ``K_t``. Whitened,
-    the default fit gets lower than the plain means do with 1.5x its iterations (on 120 frames: 754 against
-    974; the plain means need about 10,000 iterations to reach it)."""
+    the default fit gets lower than the plain means do with 1.5x its iterations (here 740 against 822, and
+    876 with the same 2000 iterations)."""
     model, _, _ = fitted
     test = _curve(120, 2.3, np.random.default_rng(11))
     observed = test.copy()
