@@ -82,6 +82,8 @@ def main() -> None:
     args = parser.parse_args()
     if min(args.vgpds_latent_dim, args.vgpds_inducing, args.vgpds_iterations) < 1:
         parser.error("--vgpds-latent-dim, --vgpds-inducing and --vgpds-iterations must be >= 1")
+    if args.vgpds_validate and len(args.vgpds_seeds) < 2:
+        parser.error("--vgpds-validate chooses among models: give several --vgpds-seeds")
     if args.vgpds_load is not None:
         missing = [str(_vgpds_path(args.vgpds_load, seed)) for seed in args.vgpds_seeds
                    if not _vgpds_path(args.vgpds_load, seed).is_file()]
@@ -209,7 +211,7 @@ def _validation_sc(model, standardised: np.ndarray, part: str, bench) -> float:
 
 def run_vgpds(args, bench, truth, seed: int) -> tuple[dict, dict]:
     """Train VGPDS on the standardised training sequences (or load it) and score both test-time inferences;
-    returns the hidden entries ``{(part, how, offset): (62, |hidden|)}``, radians, and with several seeds the
+    returns the hidden entries ``{(part, how, offset): (62, |hidden|)}``, radians, and the
     validation SC of each part with ``--vgpds-validate`` (:func:`_validation_sc`; else empty)."""
     mean, sd = bench.mean, bench.sd
     began = time.perf_counter()
@@ -246,7 +248,7 @@ def run_vgpds(args, bench, truth, seed: int) -> tuple[dict, dict]:
                 if args.save and temporal:
                     _save(args.save / f"vgpds_seed{seed}_{part}{'_offset' if offset else ''}.npy", predicted)
     validation = {}
-    if args.vgpds_validate and len(args.vgpds_seeds) > 1:
+    if args.vgpds_validate:
         for part in HIDDEN:
             validation[part] = _validation_sc(model, standardised, part, bench)
             emit(NAME, stage="validation", method=label, part=part, validation_SC=round(validation[part], 3))

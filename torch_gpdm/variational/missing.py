@@ -109,7 +109,8 @@ def _fit_latents(predictor, centred, seen, free, log_variances, divergence, iter
                       tolerance_change=1e-13)
     optimiser.step(GuardedClosure(objective, [free, log_variances]))
     if optimiser.iterations >= iterations:
-        log.info("the latents' fit stopped at its %d iterations, before converging", iterations)
+        log.warning("the new sequence's latent fit used all its %d iterations and may not have converged; "
+                    "pass more iterations", iterations)
     return free.detach(), log_variances.detach(), optimiser.value
 
 
