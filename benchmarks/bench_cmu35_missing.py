@@ -162,12 +162,12 @@ def _vgpds_path(folder: Path, seed: int) -> Path:
     return folder / f"vgpds_seed{seed}.pt"
 
 
-def _hidden_entries(reconstruction, hidden, mean, sd):
-    """``(offset, entries)``: the hidden entries of the test rows (radians) of a reconstruction made
+def _hidden_entries(reconstruction, hidden, mean, sd, rows=slice(FIRST_HIDDEN_ROW, None)):
+    """``(offset, entries)``: the hidden entries of the test ``rows`` (radians) of a reconstruction made
     with ``offset=True``, without and with the sequence's offset (it leaves the latents as they are)."""
     model_mean = reconstruction.mean
     for offset, values in ((False, model_mean), (True, model_mean + reconstruction.offset)):
-        yield offset, values.numpy()[FIRST_HIDDEN_ROW:][:, hidden] * sd[hidden] + mean[hidden]
+        yield offset, values.numpy()[rows][:, hidden] * sd[hidden] + mean[hidden]
 
 
 def _emit_scores(bench, truth, part: str, predicted: np.ndarray, **fields) -> None:
@@ -189,11 +189,11 @@ def _emit_validated(bench, truth, runs: dict, settings: str) -> None:
         best = min(scores, key=scores.get)
         weights = {seed: 1.0 / score for seed, score in scores.items()}
         weighted = sum(weights[seed] * entries[key] for seed, (entries, _) in runs.items()) / sum(weights.values())
-        validation = {str(seed): round(score, 3) for seed, score in scores.items()}
+        rounded = {str(seed): round(score, 3) for seed, score in scores.items()}
         for label, predicted in ((f"the seed with the best validation SC ({best})", runs[best][0][key]),
                                  ("seeds weighted by 1 / validation SC", weighted)):
             _emit_scores(bench, truth, part, predicted, method=f"VGPDS ({settings}), {label}", latents=key[1],
-                         offset=True, validation_SC=validation)
+                         offset=True, validation_SC=rounded)
 
 
 def _validation_sc(model, standardised: np.ndarray, part: str, bench) -> float:
@@ -204,8 +204,8 @@ def _validation_sc(model, standardised: np.ndarray, part: str, bench) -> float:
     observed = standardised.copy()
     observed[first:, hidden] = np.nan
     reconstruction = vgpds_reconstruct(model, observed, temporal=True, offset=True)
-    filled = (reconstruction.mean + reconstruction.offset).numpy()[first:FIRST_HIDDEN_ROW]
-    predicted = filled[:, hidden] * bench.sd[hidden] + bench.mean[hidden]
+    rows = slice(first, FIRST_HIDDEN_ROW)
+    predicted = dict(_hidden_entries(reconstruction, hidden, bench.mean, bench.sd, rows))[True]
     return angle_errors(bench.test[first:FIRST_HIDDEN_ROW][:, hidden], predicted, hidden, bench.scale)["SC"]
 
 
