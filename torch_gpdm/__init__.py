@@ -3,10 +3,11 @@
 Trains on any ``(T, D)`` sequences; its core knows nothing of cameras or skeletons
 (ARCHITECTURE.md). The building blocks (``kernels``, ``gram``, ``dynamics``, ``linalg``,
 ``constraints``, ``errors``, ``files``), the model (``model``, with ``fit``, ``predict`` and the
-``checkpoint`` format), missing entries of new sequences (``reconstruct``), VGPDS, the variational
-GP dynamical system (``variational``), ``datasets``, the generic samplers (``mcmc``), the GPDM's
-sampling (``sampling``), the motion prior for tracking (``tracking``) and ``plotting``; ``app``
-ties the packages together (skeleton and camera measurement models, pipeline, command line).
+``checkpoint`` format), the latent scale the model leaves free (``gauge``), missing entries of new
+sequences (``reconstruct``), VGPDS, the variational GP dynamical system (``variational``),
+``datasets``, the generic samplers (``mcmc``), the GPDM's sampling (``sampling``), the motion prior
+for tracking (``tracking``) and ``plotting``; ``app`` ties the packages together (skeleton and camera
+measurement models, pipeline, command line).
 """
 
 from .dynamics import resolve_balance
