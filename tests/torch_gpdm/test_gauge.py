@@ -121,3 +121,8 @@ def test_a_factor_that_pushes_a_parameter_out_of_its_box_is_refused_and_changes_
     with pytest.raises(ValueError, match=r"dynamics kernel's \['beta'\]"):
         rescale_latents_(model, 0.01)
     assert all(torch.equal(v, state[k]) for k, v in model.state_dict().items())
+
+
+def test_a_model_without_the_gpdm_s_kernels_is_refused():
+    with pytest.raises(TypeError, match="takes a GPDM"):
+        rescale_latents_(torch.nn.Linear(2, 2), 2.0)
