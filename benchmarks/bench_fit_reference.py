@@ -33,6 +33,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=100)
     parser.add_argument("--iterations", type=int, default=10)
     parser.add_argument("--schedule", default="joint")
+    parser.add_argument("--weights", choices=("closed-form", "lbfgs", "both"), default="closed-form",
+                        help="how w is fitted (torch_gpdm.training.fit's update_w and learn_w)")
     args = parser.parse_args()
     data = np.load(require(SHARED_DATA / "wang_gpdm_reference" / "example_model.npz"))
     with warnings.catch_warnings():
@@ -54,10 +56,12 @@ def main() -> None:
         if matched[-1] <= ORIGINAL_OBJECTIVE and not reached_matched:
             reached_matched.update(seconds=elapsed, round=round_index + 1)
 
-    _, history = fit(model, schedule=args.schedule, rounds=args.rounds, iterations=args.iterations, callback=callback)
+    _, history = fit(model, schedule=args.schedule, rounds=args.rounds, iterations=args.iterations, callback=callback,
+                     update_w=args.weights != "lbfgs", learn_w=args.weights != "closed-form")
     emit(
         "fit_reference_walk",
         schedule=args.schedule,
+        weights=args.weights,
         target_objective=ORIGINAL_OBJECTIVE,
         seconds_to_target=reached.get("seconds"),
         rounds_to_target=reached.get("round"),

@@ -1,11 +1,15 @@
 """Fitting a GPDM: L-BFGS schedules, closed-form weights, and a guard against divergence.
 
-Two schedules, both with ``w`` set in closed form at the start of every round:
+Two schedules, both with ``w`` set in closed form at the start of every round by default:
 
 * ``"joint"`` (the original code's scheme): rounds of L-BFGS over the latents and the
   log-hyperparameters together;
 * ``"alternating"`` (the bat-flight paper's): in each round, latents with the
   hyperparameters held fixed, then hyperparameters with the latents held fixed.
+
+``learn_w=True`` also puts ``ln w`` in the L-BFGS block with the hyperparameters (with or without
+the closed form each round: on the reference walk it reaches the original's objective at the
+original's latent scale in 21-25 rounds instead of 41; not better on every data set, see the README).
 
 Both stop after ``rounds`` rounds or when a round improves the objective by less than
 ``tol * (1 + |objective|)``. The optimiser is :class:`torch_gpdm.lbfgs.LBFGS` (not
@@ -71,6 +75,8 @@ class FitHistory:
 
     schedule: str
     balance: float
+    #: how w was fitted: "closed-form" (each round), "lbfgs", "both" or "fixed"
+    weights: str = "closed-form"
     objective: list[float] = field(default_factory=list)
     evaluations: int = 0
     rounds: int = 0
@@ -86,6 +92,7 @@ class FitHistory:
         return {
             "schedule": self.schedule,
             "balance": self.balance,
+            "weights": self.weights,
             "final_objective": self.final_objective,
             "initial_objective": self.objective[0],
             "rounds": self.rounds,
@@ -191,6 +198,7 @@ def fit(
     iterations: int = 10,
     tol: float = 1e-9,
     update_w: bool = True,
+    learn_w: bool = False,
     progress: bool = False,
     callback=None,
     threads: int | str | None = "auto",
@@ -203,6 +211,8 @@ def fit(
         rounds: at most this many rounds; ``iterations``: L-BFGS iterations per block and round.
         tol: stop when a round improves the objective by less than ``tol * (1 + |f|)``.
         update_w: set ``w`` in closed form at the start of each round (the original's scheme).
+        learn_w: also optimise ``ln w`` by L-BFGS, with the hyperparameters (exact and sparse models
+            on one process; a data-parallel fit sets ``w`` in closed form only).
         progress: show a progress bar over rounds.
         callback: called as ``callback(round, objective)`` after each round.
         threads: torch intra-op threads during the fit, restored afterwards. ``"auto"``: one
@@ -222,19 +232,23 @@ def fit(
         raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
     if rounds < 1 or iterations < 1:
         raise ValueError(f"rounds and iterations must be >= 1, got {rounds} and {iterations}")
+    if learn_w and getattr(model, "shard", None) is not None:
+        raise ValueError("learn_w is for fits on one process: a data-parallel fit sets w in closed form only")
     lam = resolve_balance(balance, model.data_dim, model.latent_dim)
     with _intra_op_threads(_fit_threads(model, threads)):
-        return _fit(model, schedule, lam, rounds, iterations, tol, update_w, progress, callback)
+        return _fit(model, schedule, lam, rounds, iterations, tol, update_w, learn_w, progress, callback)
 
 
 def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, tol: float, update_w: bool,
-         progress: bool, callback) -> FitResult:
-    history = FitHistory(schedule=schedule, balance=lam)
+         learn_w: bool, progress: bool, callback) -> FitResult:
+    weights = {(True, False): "closed-form", (False, True): "lbfgs", (True, True): "both"}.get((update_w, learn_w),
+                                                                                            "fixed")
+    history = FitHistory(schedule=schedule, balance=lam, weights=weights)
     start = time.perf_counter()
-    latents, hypers = [model.X], model.hyperparameters()
+    latents, hypers = [model.X], model.hyperparameters() + ([model.log_w] if learn_w else [])
     blocks = [latents + hypers] if schedule == "joint" else [latents, hypers]
-    # Only the optimised tensors get gradients; w is always set in closed form.
-    model.log_w.requires_grad_(False)
+    # Only the optimised tensors get gradients: w, unless learned, is set in closed form or held.
+    model.log_w.requires_grad_(learn_w)
     closures = [_Objective(model, block, lam, history) for block in blocks]
     optimisers = [_lbfgs(block, iterations) for block in blocks]
 

@@ -115,3 +115,8 @@ def test_exact_models_and_impossible_shards_are_refused(tmp_path):
     ran = subprocess.run([sys.executable, "-m", "torch_gpdm.app", "fit", str(tmp_path / "d.npy"), "--out",
                           str(tmp_path / "m.pt")], env=env, capture_output=True, text=True, timeout=120)
     assert ran.returncode == 2 and "--inducing" in ran.stderr, ran.stderr
+    ran = subprocess.run([sys.executable, "-m", "torch_gpdm.app", "fit", str(tmp_path / "d.npy"), "--inducing", "8",
+                          "--weights", "lbfgs", "--out", str(tmp_path / "m.pt")], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert ran.returncode == 2 and "closed form only" in ran.stderr, ran.stderr
+    assert not (tmp_path / "m.pt").exists()

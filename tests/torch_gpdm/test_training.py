@@ -128,7 +128,39 @@ def test_fit_without_w_updates_keeps_w():
     assert model.log_w.requires_grad  # restored after the fit
 
 
-@pytest.mark.parametrize("case", ["exact", "sparse", "beta at the box", "alternating"])
+@pytest.mark.parametrize("update_w", [True, False])
+@pytest.mark.parametrize("inducing", [None, 12])
+def test_learned_w_moves_and_the_objective_falls(update_w, inducing):
+    model = _cycle_model(inducing=inducing)
+    w0 = model.w.detach().clone()
+    check_fit(model, fit(model, rounds=5, iterations=10, update_w=update_w, learn_w=True))
+    assert not torch.allclose(model.w.detach(), w0)
+    assert model.log_w.requires_grad  # restored after the fit
+
+
+def test_learned_w_converges_to_the_closed_form():
+    """Run to convergence with ``ln w`` in the L-BFGS block: there w must be the closed-form maximiser of
+    ``docs/gpdm-objective.md`` (what ``update_w`` computes) and the autograd gradient for ``ln w``
+    vanish. A wrong hand-written gradient for ``ln w`` would move w off the closed form each round."""
+    model = _cycle_model()
+    result = fit(model, rounds=600, iterations=10, learn_w=True, tol=1e-12)
+    assert result.history.converged
+    learned = model.w.detach().clone()
+    model.zero_grad()
+    model.neg_log_posterior(1.0, boxed_priors=True).backward()
+    assert float(model.log_w.grad.abs().max()) < 1e-6
+    model.update_w()
+    torch.testing.assert_close(learned, model.w.detach(), rtol=1e-8, atol=0.0)
+
+
+def test_learned_w_is_refused_for_a_data_parallel_fit():
+    model = _cycle_model()
+    model.shard = object()  # stands in for torch_gpdm.distributed's shard: refused before any work
+    with pytest.raises(ValueError, match="learn_w is for fits on one process"):
+        fit(model, learn_w=True)
+
+
+@pytest.mark.parametrize("case", ["exact", "sparse", "beta at the box", "alternating", "learned w"])
 def test_each_rounds_objective_is_the_models_objective(case):
     """The objective recorded after a round (taken from the optimiser's last value when the round
     rejected nothing) is the model's objective there, re-evaluated independently (the numpy
@@ -143,7 +175,8 @@ def test_each_rounds_objective_is_the_models_objective(case):
         again = reference_objective(model) if case != "sparse" else float(model.neg_log_posterior().detach())
         recorded.append((objective, again))
 
-    fit(model, rounds=6, iterations=5, schedule="alternating" if case == "alternating" else "joint", callback=callback)
+    fit(model, rounds=6, iterations=5, schedule="alternating" if case == "alternating" else "joint",
+        learn_w=case == "learned w", callback=callback)
     assert len(recorded) >= 2
     for objective, again in recorded:
         assert objective == pytest.approx(again, rel=1e-10)

@@ -41,6 +41,22 @@ def test_fit_writes_checkpoint_and_report(tmp_path):
     assert model.metadata["source"] == str(data)
 
 
+@pytest.mark.parametrize("weights", ["lbfgs", "both"])
+def test_fit_learns_w_by_lbfgs_when_asked(tmp_path, weights):
+    data = tmp_path / "walk.npy"
+    np.save(data, _cycle())
+    reports = {}
+    for mode in ("closed-form", weights):
+        out, report = tmp_path / f"{mode}.pt", tmp_path / f"{mode}.json"
+        assert main(["fit", str(data), "--latent-dim", "2", "--rounds", "3", "--weights", mode,
+                     "--out", str(out), "--report", str(report)]) == 0
+        reports[mode] = json.loads(report.read_text())
+        assert reports[mode]["weights"] == mode
+        # The report's objective is the reloaded model's, with the w the fit ended at.
+        assert GPDM.load(out).neg_log_posterior().item() == pytest.approx(reports[mode]["final_objective"], rel=1e-12)
+    assert reports[weights]["final_objective"] != reports["closed-form"]["final_objective"]
+
+
 def test_fit_first_order_position_rbf_from_csv(tmp_path):
     data = tmp_path / "plain.csv"
     values = _cycle(dims=4)

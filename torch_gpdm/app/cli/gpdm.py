@@ -79,6 +79,8 @@ def _fit_model(sequences, channels, args, *, progress: bool, distributed: bool =
         rounds=args.rounds,
         iterations=args.iterations,
         tol=args.tol,
+        update_w=args.weights != "lbfgs",
+        learn_w=args.weights != "closed-form",
         progress=progress,
     )
 
@@ -117,6 +119,9 @@ def cmd_fit(args) -> int:
     if world > 1 and args.inducing is None:
         raise ValueError(f"a data-parallel fit over {world} processes needs --inducing M (the sparse GPDM): the exact "
                          "objective does not split over frames")
+    if world > 1 and args.weights != "closed-form":
+        raise ValueError(f"--weights {args.weights} is for fits on one process: a data-parallel fit sets w in "
+                         "closed form only")
     data = _load_data(args)
     rank, world = init_from_environment(device=args.device)
     try:
@@ -233,6 +238,9 @@ def _add_model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--balance", type=balance, default=1.0,
                         help="dynamics weight lambda: a number, or 'auto' for D/q (B-GPDM); default 1")
     parser.add_argument("--schedule", choices=SCHEDULES, default="joint", help="optimiser schedule (default joint)")
+    parser.add_argument("--weights", choices=("closed-form", "lbfgs", "both"), default="closed-form",
+                        help="how w is fitted: in closed form each round (the original's scheme, default), by L-BFGS "
+                        "with the hyperparameters, or both")
     parser.add_argument("--rounds", type=positive_int, default=100, help="outer rounds (default 100)")
     parser.add_argument("--iterations", type=positive_int, default=10, help="L-BFGS iterations per round (default 10)")
     parser.add_argument("--tol", type=nonnegative_float, default=1e-9, help="relative improvement per round to stop at")
