@@ -21,7 +21,7 @@ import numpy as np
 
 from torch_gpdm import GPDM
 from torch_gpdm.gauge import latent_rms, objective_at_rms
-from torch_gpdm.training import fit
+from torch_gpdm.training import WEIGHT_MODES, fit, weight_options
 
 from _common import SHARED_DATA, emit, require
 
@@ -33,7 +33,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=100)
     parser.add_argument("--iterations", type=int, default=10)
     parser.add_argument("--schedule", default="joint")
-    parser.add_argument("--weights", choices=("closed-form", "lbfgs", "both"), default="closed-form",
+    parser.add_argument("--weights", choices=tuple(WEIGHT_MODES), default="closed-form",
                         help="how w is fitted (torch_gpdm.training.fit's update_w and learn_w)")
     args = parser.parse_args()
     data = np.load(require(SHARED_DATA / "wang_gpdm_reference" / "example_model.npz"))
@@ -57,7 +57,7 @@ def main() -> None:
             reached_matched.update(seconds=elapsed, round=round_index + 1)
 
     _, history = fit(model, schedule=args.schedule, rounds=args.rounds, iterations=args.iterations, callback=callback,
-                     update_w=args.weights != "lbfgs", learn_w=args.weights != "closed-form")
+                     **weight_options(args.weights))
     emit(
         "fit_reference_walk",
         schedule=args.schedule,

@@ -42,6 +42,8 @@ if TYPE_CHECKING:  # annotations only: the model imports this module, not the re
 log = logging.getLogger(__name__)
 
 SCHEDULES = ("joint", "alternating")
+#: how a fit sets ``w`` (the command line's ``--weights``): ``(update_w, learn_w)`` of :func:`fit`
+WEIGHT_MODES = {"closed-form": (True, False), "lbfgs": (False, True), "both": (True, True)}
 
 #: up to this many frames a fit on the CPU runs on one intra-op thread (see :func:`fit`)
 SMALL_FIT_FRAMES = 512
@@ -58,6 +60,14 @@ def _intra_op_threads(count: int | None):
     finally:
         if torch.get_num_threads() != previous:
             torch.set_num_threads(previous)
+
+
+def weight_options(mode: str) -> dict[str, bool]:
+    """:func:`fit`'s ``update_w`` and ``learn_w`` for one of ``WEIGHT_MODES``."""
+    if mode not in WEIGHT_MODES:
+        raise ValueError(f"weights must be one of {tuple(WEIGHT_MODES)}, got {mode!r}")
+    update_w, learn_w = WEIGHT_MODES[mode]
+    return {"update_w": update_w, "learn_w": learn_w}
 
 
 def _fit_threads(model: GPDM, threads: int | str | None) -> int | None:
@@ -241,8 +251,7 @@ def fit(
 
 def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, tol: float, update_w: bool,
          learn_w: bool, progress: bool, callback) -> FitResult:
-    weights = {(True, False): "closed-form", (False, True): "lbfgs", (True, True): "both"}.get((update_w, learn_w),
-                                                                                            "fixed")
+    weights = next((mode for mode, flags in WEIGHT_MODES.items() if flags == (update_w, learn_w)), "fixed")
     history = FitHistory(schedule=schedule, balance=lam, weights=weights)
     start = time.perf_counter()
     latents, hypers = [model.X], model.hyperparameters() + ([model.log_w] if learn_w else [])

@@ -20,7 +20,7 @@ from torch_gpdm import GPDM, GPDMNumericalError, JitterWarning, NotPositiveDefin
 from torch_gpdm.datasets import load_amc, load_bat_csv
 from torch_gpdm.lbfgs import LBFGS
 from torch_gpdm.linalg import safe_cholesky
-from torch_gpdm.training import fit
+from torch_gpdm.training import fit, weight_options
 
 import reference_gpdm as ref
 from conftest import require_file
@@ -189,6 +189,9 @@ def test_fit_rejects_bad_options():
     model = GPDM(sequences, 2)
     with pytest.raises(ValueError, match="schedule"):
         fit(model, schedule="sgd")
+    with pytest.raises(ValueError, match="weights must be one of"):
+        weight_options("adam")
+    assert weight_options("lbfgs") == {"update_w": False, "learn_w": True}
     with pytest.raises(ValueError, match="rounds"):
         fit(model, rounds=0)
     with pytest.raises(ValueError, match="balance"):

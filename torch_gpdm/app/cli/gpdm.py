@@ -19,7 +19,7 @@ from torch_gpdm.files import write_csv, write_json
 from torch_gpdm.kernels import DYNAMICS_KERNELS
 from torch_gpdm.model import GPDM
 from torch_gpdm.sparse import INDUCING_INITS
-from torch_gpdm.training import SCHEDULES, fit
+from torch_gpdm.training import SCHEDULES, WEIGHT_MODES, fit, weight_options
 
 from .arguments import balance, device_name, frame_range, nonnegative_float, nonnegative_int, positive_int
 from .outputs import Output, RunLock, check_outputs, is_checkpoint_file, not_binary_output
@@ -79,8 +79,7 @@ def _fit_model(sequences, channels, args, *, progress: bool, distributed: bool =
         rounds=args.rounds,
         iterations=args.iterations,
         tol=args.tol,
-        update_w=args.weights != "lbfgs",
-        learn_w=args.weights != "closed-form",
+        **weight_options(args.weights),
         progress=progress,
     )
 
@@ -238,7 +237,7 @@ def _add_model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--balance", type=balance, default=1.0,
                         help="dynamics weight lambda: a number, or 'auto' for D/q (B-GPDM); default 1")
     parser.add_argument("--schedule", choices=SCHEDULES, default="joint", help="optimiser schedule (default joint)")
-    parser.add_argument("--weights", choices=("closed-form", "lbfgs", "both"), default="closed-form",
+    parser.add_argument("--weights", choices=tuple(WEIGHT_MODES), default="closed-form",
                         help="how w is fitted: in closed form each round (the original's scheme, default), by L-BFGS "
                         "with the hyperparameters, or both")
     parser.add_argument("--rounds", type=positive_int, default=100, help="outer rounds (default 100)")
