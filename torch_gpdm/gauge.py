@@ -87,12 +87,11 @@ def rescale_latents_(model: GPDM, factor: float) -> GPDM:
 def objective_at_rms(model: GPDM, rms: float, balance=1.0) -> float:
     """The objective of the model equivalent to ``model`` whose latents have root mean square ``rms``
     (:func:`rescale_latents_`); ``model`` is left exactly as it was."""
-    saved = [p.detach().clone() for p in (*_scaled_tensors(model), model.obs_kernel.log_params,
-                                          model.dyn_kernel.log_params)]
+    moved = [*_scaled_tensors(model), model.obs_kernel.log_params, model.dyn_kernel.log_params]
+    saved = [p.detach().clone() for p in moved]
     try:
         rescale_latents_(model, rms / latent_rms(model))
         return float(model.neg_log_posterior(balance))
     finally:
-        for p, value in zip((*_scaled_tensors(model), model.obs_kernel.log_params, model.dyn_kernel.log_params),
-                            saved):
+        for p, value in zip(moved, saved):
             p.copy_(value)
