@@ -15,6 +15,7 @@ own. Prints one JSON line per configuration.
 
     python benchmarks/bench_scaling.py                          # per-evaluation table, N = 2k..40k
     python benchmarks/bench_scaling.py --converge 20000 --inducing 200   # a fit to convergence
+    python benchmarks/bench_scaling.py --converge 20000 --score-rounds 10 50 100   # ... scored on a new flight
     python benchmarks/bench_scaling.py --held-out 2000 --inducing 200    # sparse vs exact on unseen frames
     python benchmarks/bench_scaling.py --real cmu35             # real data: per evaluation, exact and sparse
     python benchmarks/bench_scaling.py --real cmu35 --fit [--exact]      # real data: a fit to convergence
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import statistics
 import subprocess
@@ -97,34 +99,79 @@ def one_evaluation(label: str, sequences: list[np.ndarray], inducing: int | None
             "peak_rss_mb": round(peak_mb(), 1)}
 
 
-def converge(label: str, sequences: list[np.ndarray], inducing: int | None, rounds: int, tol: float) -> dict:
+def held_out_flight() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A new synthetic flight (400 frames, a seed no fit uses) with its odd channels hidden over the second
+    half: ``(observed (400, D) with NaN, noisy (400, D), clean (400, D))``; ``clean`` is the same flight
+    without its 0.5 degree noise, the truth a model should recover."""
+    noisy = np.asarray(synthetic_bat_flight(400, seed=999).sequences[0])
+    clean = np.asarray(synthetic_bat_flight(400, seed=999, noise=0.0).sequences[0])
+    observed = noisy.copy()
+    observed[200:, _hidden_channels(noisy)] = np.nan
+    return observed, noisy, clean
+
+
+def _hidden_channels(values: np.ndarray) -> np.ndarray:
+    return np.arange(values.shape[1]) % 2 == 1
+
+
+def held_out_errors(model: GPDM, flight) -> dict:
+    """RMS errors of ``model``'s reconstruction of the hidden entries of ``held_out_flight()``, against
+    the noisy flight and against its noise-free truth."""
+    from torch_gpdm.reconstruct import reconstruct_missing
+
+    observed, noisy, clean = flight
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        filled = reconstruct_missing(model, observed).filled.numpy()
+    hidden = _hidden_channels(noisy)
+    return {"rms": round(float(np.sqrt(((filled[200:, hidden] - noisy[200:, hidden]) ** 2).mean())), 4),
+            "rms_to_noise_free": round(float(np.sqrt(((filled[200:, hidden] - clean[200:, hidden]) ** 2).mean())), 4)}
+
+
+def noise_sd(kernel) -> float:
+    """A kernel's noise standard deviation ``beta^-1/2``."""
+    return float(f"{math.exp(-0.5 * float(kernel.log_params[kernel.names.index('beta')])):.4g}")
+
+
+def converge(label: str, sequences: list[np.ndarray], inducing: int | None, rounds: int, tol: float,
+             score_rounds: set[int] = frozenset()) -> dict:
+    """A fit to convergence; in the rounds ``score_rounds`` (synthetic flights only) the held-out flight's
+    errors and both kernels' noise standard deviations are recorded, with the clock stopped."""
+    flight = held_out_flight() if score_rounds else None
+    scores = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         model = GPDM(sequences, 3, inducing=inducing)
         start = time.perf_counter()
+        paused = 0.0
 
         def progress(round_index, objective):  # to stderr, so that a long run shows where it is
-            print(f"round {round_index + 1}: {objective:.4f} at {time.perf_counter() - start:.0f} s", file=sys.stderr,
-                  flush=True)
+            nonlocal paused
+            elapsed = time.perf_counter() - start - paused
+            print(f"round {round_index + 1}: {objective:.4f} at {elapsed:.0f} s", file=sys.stderr, flush=True)
+            if round_index + 1 in score_rounds:
+                stop = time.perf_counter()
+                scores.append({"round": round_index + 1, "fit_seconds": round(elapsed, 1),
+                               "objective": round(objective, 1), "observation_noise_sd": noise_sd(model.obs_kernel),
+                               "dynamics_noise_sd": noise_sd(model.dyn_kernel), **held_out_errors(model, flight)})
+                paused += time.perf_counter() - stop
 
         history = fit(model, rounds=rounds, tol=tol, callback=progress).history
-    return {"data": label, "frames": model.n_frames, "inducing": inducing,
-            "fit_seconds": round(time.perf_counter() - start, 1),
-            "rounds": history.rounds, "evaluations": history.evaluations, "converged": history.converged,
-            "tol": tol, "objective": [round(history.objective[0], 2), round(history.final_objective, 2)],
-            "peak_rss_mb": round(peak_mb(), 1)}
+    record = {"data": label, "frames": model.n_frames, "inducing": inducing,
+              "fit_seconds": round(time.perf_counter() - start - paused, 1),
+              "rounds": history.rounds, "evaluations": history.evaluations, "converged": history.converged,
+              "tol": tol, "objective": [round(history.objective[0], 2), round(history.final_objective, 2)],
+              "peak_rss_mb": round(peak_mb(), 1)}
+    if scores:
+        record["held_out_by_round"] = scores
+    return record
 
 
 def held_out(n_frames: int, inducing: int, rounds: int) -> dict:
     """Both models fitted on ``n_frames`` frames; a new flight's second half of channels predicted from
     its first half (latents fitted under the dynamics, ``reconstruct_missing``), RMS error."""
-    from torch_gpdm.reconstruct import reconstruct_missing
-
     train = flights(n_frames)
-    test = np.asarray(synthetic_bat_flight(400, seed=999).sequences[0])
-    hidden = np.arange(test.shape[1]) % 2 == 1
-    observed = test.copy()
-    observed[200:, hidden] = np.nan
+    flight = held_out_flight()
     out = {"frames": n_frames, "inducing": inducing}
     for label, count in (("exact", None), ("sparse", inducing)):
         with warnings.catch_warnings():
@@ -133,9 +180,7 @@ def held_out(n_frames: int, inducing: int, rounds: int) -> dict:
             start = time.perf_counter()
             fit(model, rounds=rounds)
             seconds = time.perf_counter() - start
-            filled = reconstruct_missing(model, observed).filled.numpy()
-        error = filled[200:, hidden] - test[200:, hidden]
-        out[f"{label}_rms"] = round(float(np.sqrt((error ** 2).mean())), 4)
+        out[f"{label}_rms"] = held_out_errors(model, flight)["rms"]
         out[f"{label}_fit_seconds"] = round(seconds, 1)
     out["sparse_over_exact"] = round(out["sparse_rms"] / out["exact_rms"], 3)
     return out
@@ -147,7 +192,7 @@ def _child(args) -> None:
     if args.held_out:
         record = held_out(args.held_out, args.inducing, args.rounds)
     elif args.converge or args.fit:
-        record = converge(*data_for(args), inducing, args.rounds, args.tol)
+        record = converge(*data_for(args), inducing, args.rounds, args.tol, set(args.score_rounds))
     else:
         record = one_evaluation(*data_for(args), inducing)
     print(json.dumps(record), flush=True)
@@ -164,18 +209,27 @@ def main() -> None:
     parser.add_argument("--held-out", type=int, help="compare sparse and exact on a new flight after fitting this many")
     parser.add_argument("--rounds", type=int, default=100)
     parser.add_argument("--tol", type=float, default=1e-6)
+    parser.add_argument("--score-rounds", type=int, nargs="+", default=[],
+                        help="with --converge: after these rounds, reconstruct a held-out flight's hidden channels "
+                             "(clock stopped) and record its errors, also against the noise-free flight")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.fit and not args.real:
         parser.error("--fit goes with --real (synthetic flights: --converge N)")
     if args.real and (args.converge or args.held_out):
         parser.error("--real takes --fit, not --converge or --held-out")
+    if args.score_rounds and not args.converge:
+        parser.error("--score-rounds goes with --converge (a held-out synthetic flight)")
+    if any(r < 1 for r in args.score_rounds):
+        parser.error(f"--score-rounds must be rounds >= 1, got {args.score_rounds}")
     if args.child:
         _child(args)
         return
     common = ["--inducing", str(args.inducing), "--rounds", str(args.rounds), "--tol", str(args.tol)]
     if args.real:
         common += ["--real", args.real]
+    if args.score_rounds:
+        common += ["--score-rounds", *map(str, args.score_rounds)]
     if args.converge or args.fit:
         jobs = [(["--converge", str(args.converge)] if args.converge else ["--fit"]) + (["--exact"] if args.exact else [])]
     elif args.real:
