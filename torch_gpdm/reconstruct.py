@@ -28,7 +28,21 @@ import torch
 
 from .predict import ObservationMap
 
-__all__ = ["Reconstruction", "checked_observations", "fill_missing", "reconstruct_missing", "sequence_offset"]
+__all__ = ["Reconstruction", "checked_observations", "fill_missing", "nearest_rows", "reconstruct_missing",
+           "sequence_offset"]
+
+#: entries of the (frames, training frames, channels) differences a nearest-frame search holds at once
+SEARCH_BLOCK = 1 << 24
+
+
+def nearest_rows(queries: torch.Tensor, references: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``(T,)`` index of the row of ``references (N, D)`` nearest each row of ``queries (T, D)`` in
+    ``sum_d weight_d (q_d - r_d)^2`` (``weight (T, D)`` or ``(D,)``). A block of queries at a time:
+    all ``T x N x D`` differences at once are 1 GB for 400 frames against 20,000 of 15 channels."""
+    weight = weight.expand_as(queries)
+    rows = max(1, SEARCH_BLOCK // max(1, references.numel()))
+    return torch.cat([((queries[i:i + rows, None, :] - references[None]) ** 2 * weight[i:i + rows, None, :])
+                      .sum(-1).argmin(1) for i in range(0, len(queries), rows)])
 
 
 @dataclass
@@ -52,9 +66,7 @@ def _start(model, observe: ObservationMap, observed: torch.Tensor, seen: torch.T
     training = model.X.detach()
     with torch.no_grad():
         shapes, _ = observe(training, with_variance=False)  # (N, D)
-        values = torch.nan_to_num(observed)
-        distance = ((values[:, None, :] - shapes[None]) ** 2 * seen[:, None, :]).sum(-1)  # (T, N)
-        start = training[distance.argmin(1)].clone()
+        start = training[nearest_rows(torch.nan_to_num(observed), shapes, seen.to(shapes.dtype))].clone()
         has = seen.any(1)
         if not bool(has.all()):
             frames = torch.arange(len(start), dtype=start.dtype, device=start.device)

@@ -106,3 +106,37 @@ def test_a_shifted_sequence_gets_its_shift_back(setting):
     assert error < 0.5 * before
     np.testing.assert_array_equal(shifted.filled.numpy()[:20], moved[:20])
     np.testing.assert_array_equal(shifted.latents.numpy(), plain.latents.numpy())  # the latents do not move
+
+
+def test_the_start_search_in_blocks_finds_each_frames_nearest_training_frame(setting, monkeypatch):
+    """The start is searched a block of frames at a time (a long sequence against a large training set
+    would need T x N x D at once): one frame per block gives the nearest training reconstruction over
+    each frame's observed entries, as numpy finds it, and the same reconstruction as one block."""
+    import torch_gpdm.reconstruct as module
+    from torch_gpdm.predict import ObservationMap
+
+    model, _, new = setting
+    observed = new.copy()
+    observed[::3, 1] = np.nan
+    observed[10:, 4] = np.nan
+    seen = np.isfinite(observed)
+    whole = reconstruct_missing(model, observed, rounds=2, iterations=5)
+    monkeypatch.setattr(module, "SEARCH_BLOCK", 1)  # one frame per block
+    observe = ObservationMap(model)
+    start = module._start(model, observe, torch.as_tensor(observed), torch.as_tensor(seen))
+    shapes = observe(model.X.detach(), with_variance=False)[0].numpy()
+    distance = (np.where(seen[:, None, :], np.nan_to_num(observed)[:, None, :] - shapes[None], 0.0) ** 2).sum(-1)
+    np.testing.assert_array_equal(start.numpy(), model.X.detach().numpy()[distance.argmin(1)])
+    blocked = reconstruct_missing(model, observed, rounds=2, iterations=5)
+    torch.testing.assert_close(blocked.filled, whole.filled, rtol=0, atol=0)
+
+
+def test_nearest_rows_with_channel_weights_across_blocks(monkeypatch):
+    import torch_gpdm.reconstruct as module
+
+    rng = np.random.default_rng(5)
+    queries, references, weight = rng.standard_normal((23, 4)), rng.standard_normal((31, 4)), rng.random(4)
+    expected = ((queries[:, None, :] - references[None]) ** 2 * weight).sum(-1).argmin(1)
+    monkeypatch.setattr(module, "SEARCH_BLOCK", 3 * references.size)  # blocks of 3 queries, the last of 2
+    found = module.nearest_rows(torch.as_tensor(queries), torch.as_tensor(references), torch.as_tensor(weight))
+    np.testing.assert_array_equal(found.numpy(), expected)

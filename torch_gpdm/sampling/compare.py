@@ -32,13 +32,13 @@ def infer_latents(model: GPDM, frames, *, iterations: int = 50) -> torch.Tensor:
     if not torch.isfinite(frames).all():
         raise ValueError("frames contain NaN or inf: fill or drop the gaps first")
     from ..predict import ObservationMap
+    from ..reconstruct import nearest_rows
 
     with torch.no_grad():
         weight = model.w.detach() ** 2
         centered = frames - model.mean
         training = model.Y.detach()
-        distance = (((centered[:, None, :] - training[None]) ** 2) * weight).sum(-1)
-        latents = model.X.detach()[distance.argmin(1)].clone()
+        latents = model.X.detach()[nearest_rows(centered, training, weight)].clone()
         obs = ObservationMap(model)
     latents.requires_grad_(True)
     optimiser = torch.optim.LBFGS([latents], max_iter=iterations, line_search_fn="strong_wolfe")
