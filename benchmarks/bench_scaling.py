@@ -16,6 +16,7 @@ own. Prints one JSON line per configuration.
     python benchmarks/bench_scaling.py                          # per-evaluation table, N = 2k..40k
     python benchmarks/bench_scaling.py --converge 20000 --inducing 200   # a fit to convergence
     python benchmarks/bench_scaling.py --converge 20000 --score-rounds 10 50 100   # ... scored on a new flight
+    python benchmarks/bench_scaling.py --converge 20000 --early-stopping 5 2       # ... stopped on another one
     python benchmarks/bench_scaling.py --held-out 2000 --inducing 200    # sparse vs exact on unseen frames
     python benchmarks/bench_scaling.py --real cmu35             # real data: per evaluation, exact and sparse
     python benchmarks/bench_scaling.py --real cmu35 --fit [--exact]      # real data: a fit to convergence
@@ -36,7 +37,7 @@ import warnings
 import numpy as np
 import torch
 
-from torch_gpdm import GPDM, fit
+from torch_gpdm import GPDM, EarlyStopping, ReconstructionError, fit
 from torch_gpdm.datasets import load_bat_csv, load_cmu35, synthetic_bat_flight
 
 from _common import SHARED_DATA, emit, require
@@ -99,12 +100,16 @@ def one_evaluation(label: str, sequences: list[np.ndarray], inducing: int | None
             "peak_rss_mb": round(peak_mb(), 1)}
 
 
-def held_out_flight() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+#: seeds of the scored held-out flight and of the early-stopping check's flight (no fit trains on either)
+TEST_SEED, CHECK_SEED = 999, 998
+
+
+def held_out_flight(seed: int = TEST_SEED) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A new synthetic flight (400 frames, a seed no fit uses) with its odd channels hidden over the second
     half: ``(observed (400, D) with NaN, noisy (400, D), clean (400, D))``; ``clean`` is the same flight
     without its 0.5 degree noise, the truth a model should recover."""
-    noisy = np.asarray(synthetic_bat_flight(400, seed=999).sequences[0])
-    clean = np.asarray(synthetic_bat_flight(400, seed=999, noise=0.0).sequences[0])
+    noisy = np.asarray(synthetic_bat_flight(400, seed=seed).sequences[0])
+    clean = np.asarray(synthetic_bat_flight(400, seed=seed, noise=0.0).sequences[0])
     observed = noisy.copy()
     observed[200:, _hidden_channels(noisy)] = np.nan
     return observed, noisy, clean
@@ -134,10 +139,16 @@ def noise_sd(kernel) -> float:
 
 
 def converge(label: str, sequences: list[np.ndarray], inducing: int | None, rounds: int, tol: float,
-             score_rounds: set[int] = frozenset()) -> dict:
+             score_rounds: set[int] = frozenset(), early: tuple[int, int] | None = None) -> dict:
     """A fit to convergence; in the rounds ``score_rounds`` (synthetic flights only) the held-out flight's
-    errors and both kernels' noise standard deviations are recorded, with the clock stopped."""
-    flight = held_out_flight() if score_rounds else None
+    errors and both kernels' noise standard deviations are recorded, with the clock stopped. ``early``
+    ``(every, patience)``: early stopping on another held-out flight (its time counts), and the kept model
+    scored on the first."""
+    flight = held_out_flight() if score_rounds or early else None
+    stopper = None
+    if early:
+        observed, noisy, _ = held_out_flight(CHECK_SEED)
+        stopper = EarlyStopping(ReconstructionError([observed], [noisy]), every=early[0], patience=early[1])
     scores = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
@@ -156,7 +167,7 @@ def converge(label: str, sequences: list[np.ndarray], inducing: int | None, roun
                                "dynamics_noise_sd": noise_sd(model.dyn_kernel), **held_out_errors(model, flight)})
                 paused += time.perf_counter() - stop
 
-        history = fit(model, rounds=rounds, tol=tol, callback=progress).history
+        history = fit(model, rounds=rounds, tol=tol, callback=progress, early_stopping=stopper).history
     record = {"data": label, "frames": model.n_frames, "inducing": inducing,
               "fit_seconds": round(time.perf_counter() - start - paused, 1),
               "rounds": history.rounds, "evaluations": history.evaluations, "converged": history.converged,
@@ -164,6 +175,10 @@ def converge(label: str, sequences: list[np.ndarray], inducing: int | None, roun
               "peak_rss_mb": round(peak_mb(), 1)}
     if scores:
         record["held_out_by_round"] = scores
+    if stopper is not None:
+        record.update(early_stopping={"every": early[0], "patience": early[1], "checks": history.validation,
+                                      "kept_round": history.best_round, "stopped_early": history.stopped_early},
+                      kept_model=held_out_errors(model, flight))
     return record
 
 
@@ -192,7 +207,8 @@ def _child(args) -> None:
     if args.held_out:
         record = held_out(args.held_out, args.inducing, args.rounds)
     elif args.converge or args.fit:
-        record = converge(*data_for(args), inducing, args.rounds, args.tol, set(args.score_rounds))
+        record = converge(*data_for(args), inducing, args.rounds, args.tol, set(args.score_rounds),
+                          tuple(args.early_stopping) if args.early_stopping else None)
     else:
         record = one_evaluation(*data_for(args), inducing)
     print(json.dumps(record), flush=True)
@@ -212,6 +228,9 @@ def main() -> None:
     parser.add_argument("--score-rounds", type=int, nargs="+", default=[],
                         help="with --converge: after these rounds, reconstruct a held-out flight's hidden channels "
                              "(clock stopped) and record its errors, also against the noise-free flight")
+    parser.add_argument("--early-stopping", type=int, nargs=2, metavar=("EVERY", "PATIENCE"),
+                        help="with --converge: check the model on another held-out flight every EVERY rounds and "
+                             "stop after PATIENCE checks without a better one (torch_gpdm.EarlyStopping)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.fit and not args.real:
@@ -220,6 +239,8 @@ def main() -> None:
         parser.error("--real takes --fit, not --converge or --held-out")
     if args.score_rounds and not args.converge:
         parser.error("--score-rounds goes with --converge (a held-out synthetic flight)")
+    if args.early_stopping and (not args.converge or min(args.early_stopping) < 1):
+        parser.error("--early-stopping EVERY PATIENCE goes with --converge, both >= 1")
     if any(r < 1 for r in args.score_rounds):
         parser.error(f"--score-rounds must be rounds >= 1, got {args.score_rounds}")
     if args.child:
@@ -230,6 +251,8 @@ def main() -> None:
         common += ["--real", args.real]
     if args.score_rounds:
         common += ["--score-rounds", *map(str, args.score_rounds)]
+    if args.early_stopping:
+        common += ["--early-stopping", *map(str, args.early_stopping)]
     if args.converge or args.fit:
         jobs = [(["--converge", str(args.converge)] if args.converge else ["--fit"]) + (["--exact"] if args.exact else [])]
     elif args.real:

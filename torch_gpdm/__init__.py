@@ -19,6 +19,7 @@ from .predict import MotionPrior, ObservationMap, mean_trajectory, project, simu
 from .reconstruct import Reconstruction, reconstruct_missing
 from .sampling import TrajectoryTarget, sample_trajectories
 from .training import FitHistory, FitResult, fit
+from .validation import EarlyStopping, ReconstructionError
 from .variational import VGPDS
 
 __version__ = "0.1.0"
@@ -27,6 +28,7 @@ __all__ = [
     "GPDM",
     "HMC",
     "CheckpointError",
+    "EarlyStopping",
     "FitHistory",
     "FitResult",
     "GPDMNumericalError",
@@ -38,6 +40,7 @@ __all__ = [
     "ObservationMap",
     "RBFKernel",
     "Reconstruction",
+    "ReconstructionError",
     "TrajectoryTarget",
     "VGPDS",
     "__version__",

@@ -38,6 +38,7 @@ from .objective import EvaluationCache, objective_and_gradients, supports_hand_g
 
 if TYPE_CHECKING:  # annotations only: the model imports this module, not the reverse
     from .model import GPDM
+    from .validation import EarlyStopping
 
 log = logging.getLogger(__name__)
 
@@ -93,10 +94,16 @@ class FitHistory:
     failed_evaluations: int = 0
     converged: bool = False
     seconds: float = 0.0
+    #: early stopping (``fit(..., early_stopping=)``): ``(round, score)`` of each check, the round whose
+    #: parameters the fit kept, and whether it stopped before its rounds ran out
+    validation: list[tuple[int, float]] = field(default_factory=list)
+    best_round: int | None = None
+    stopped_early: bool = False
 
     @property
     def final_objective(self) -> float:
-        return self.objective[-1]
+        """The objective of the parameters the fit left (early stopping: the best check's round)."""
+        return self.objective[self.best_round if self.best_round is not None else -1]
 
     def as_dict(self) -> dict:
         return {
@@ -111,6 +118,8 @@ class FitHistory:
             "converged": self.converged,
             "seconds": self.seconds,
             "objective_history": self.objective,
+            **({"validation": [list(check) for check in self.validation], "best_round": self.best_round,
+                "stopped_early": self.stopped_early} if self.validation else {}),
         }
 
 
@@ -195,6 +204,17 @@ def _round_objective(model: GPDM, balance: float, last: LBFGS, clean: bool) -> f
     return _objective_or_nan(model, balance)
 
 
+def _keep_best(model: GPDM, early_stopping: EarlyStopping, history: FitHistory) -> None:
+    """After the rounds: check the last round if no check saw it, put the best check's parameters
+    back, and record the checks in ``history``."""
+    if not early_stopping.checks or early_stopping.checks[-1][0] != history.rounds:
+        early_stopping.after_round(history.rounds, model, last=True)
+    early_stopping.restore_best(model)
+    history.validation, history.best_round = list(early_stopping.checks), early_stopping.best_round
+    log.info("early stopping: kept round %s of %d (held-out score %.6g; checks %s)", history.best_round,
+             history.rounds, early_stopping.best_score, ", ".join(f"{r}: {v:.4g}" for r, v in early_stopping.checks))
+
+
 def _all_finite(model: GPDM) -> bool:
     return all(torch.isfinite(p).all() for p in model.parameters())
 
@@ -212,6 +232,7 @@ def fit(
     progress: bool = False,
     callback=None,
     threads: int | str | None = "auto",
+    early_stopping: EarlyStopping | None = None,
 ) -> FitResult:
     """Fit ``model`` in place by maximising the GPDM posterior.
 
@@ -225,6 +246,9 @@ def fit(
             on one process; a data-parallel fit sets ``w`` in closed form only).
         progress: show a progress bar over rounds.
         callback: called as ``callback(round, objective)`` after each round.
+        early_stopping: a :class:`~torch_gpdm.validation.EarlyStopping` that scores the model on
+            held-out data every few rounds, stops the fit when it stops improving and leaves the
+            model at its best check (its time counts in the fit's). A fresh one per fit.
         threads: torch intra-op threads during the fit, restored afterwards. ``"auto"``: one
             thread for CPU models of at most ``SMALL_FIT_FRAMES`` frames, whose kernel matrices
             are too small to split (waking OpenMP threads for a 130 x 130 Cholesky cost more than
@@ -246,11 +270,12 @@ def fit(
         raise ValueError("learn_w is for fits on one process: a data-parallel fit sets w in closed form only")
     lam = resolve_balance(balance, model.data_dim, model.latent_dim)
     with _intra_op_threads(_fit_threads(model, threads)):
-        return _fit(model, schedule, lam, rounds, iterations, tol, update_w, learn_w, progress, callback)
+        return _fit(model, schedule, lam, rounds, iterations, tol, update_w, learn_w, progress, callback,
+                    early_stopping)
 
 
 def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, tol: float, update_w: bool,
-         learn_w: bool, progress: bool, callback) -> FitResult:
+         learn_w: bool, progress: bool, callback, early_stopping: EarlyStopping | None) -> FitResult:
     weights = next((mode for mode, flags in WEIGHT_MODES.items() if flags == (update_w, learn_w)), "fixed")
     history = FitHistory(schedule=schedule, balance=lam, weights=weights)
     start = time.perf_counter()
@@ -301,6 +326,12 @@ def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, t
             if abs(previous - current) < tol * (1.0 + abs(current)):
                 history.converged = True
                 break
+            if early_stopping is not None and early_stopping.after_round(history.rounds, model,
+                                                                         last=history.rounds == rounds):
+                history.stopped_early = True
+                break
+        if early_stopping is not None:
+            _keep_best(model, early_stopping, history)
     finally:
         bar.close()
         model.log_w.requires_grad_(True)

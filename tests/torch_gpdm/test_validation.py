@@ -1,0 +1,112 @@
+"""Early stopping on held-out data (``torch_gpdm.validation``) inside ``fit``.
+
+The scores in the stopping tests are scripted (ours, not the model's), so which round must be kept
+and when the fit must stop are known in advance; the kept parameters are compared with a copy taken
+by the fit's own callback at that round."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from torch_gpdm import GPDM, EarlyStopping, ReconstructionError
+from torch_gpdm.datasets import synthetic_bat_flight
+from torch_gpdm.reconstruct import reconstruct_missing
+from torch_gpdm.validation import hide_channels
+
+
+def _model() -> GPDM:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return GPDM(synthetic_bat_flight(120, seed=3).sequences, 2)
+
+
+class _Scripted:
+    """Returns the given scores in turn, one per check."""
+
+    def __init__(self, scores):
+        self.scores, self.calls = list(scores), 0
+
+    def __call__(self, model):
+        self.calls += 1
+        return self.scores[self.calls - 1]
+
+
+def _fit_with(scores, rounds=20, every=2, patience=2):
+    model = _model()
+    copies = {}
+
+    def keep(round_index, objective):
+        copies[round_index + 1] = {n: p.detach().clone() for n, p in model.named_parameters()}
+
+    stopper = EarlyStopping(_Scripted(scores), every=every, patience=patience)
+    history = model.fit(rounds=rounds, iterations=5, tol=0.0, callback=keep, early_stopping=stopper).history
+    return model, history, copies
+
+
+def test_the_fit_stops_after_patience_checks_without_a_better_score_and_keeps_the_best_round():
+    model, history, copies = _fit_with([5.0, 3.0, 4.0, 6.0, 1.0])  # checks at rounds 2, 4, 6, 8
+    assert history.stopped_early and history.rounds == 8
+    assert history.validation == [(2, 5.0), (4, 3.0), (6, 4.0), (8, 6.0)]
+    assert history.best_round == 4
+    for name, param in model.named_parameters():
+        torch.testing.assert_close(param.detach(), copies[4][name], rtol=0, atol=0)
+    with torch.no_grad():
+        assert history.final_objective == pytest.approx(float(model.neg_log_posterior()), rel=1e-10)
+    assert history.final_objective == history.objective[4] != history.objective[-1]
+    assert history.as_dict()["best_round"] == 4
+
+
+def test_improving_scores_run_every_round_and_keep_the_last():
+    model, history, copies = _fit_with([4.0, 3.0, 2.0, 1.0, 0.5], rounds=9, every=2)  # rounds 2, 4, 6, 8 and 9
+    assert not history.stopped_early and history.rounds == 9
+    assert [r for r, _ in history.validation] == [2, 4, 6, 8, 9]
+    assert history.best_round == 9 and history.final_objective == history.objective[-1]
+    for name, param in model.named_parameters():
+        torch.testing.assert_close(param.detach(), copies[9][name], rtol=0, atol=0)
+
+
+def test_a_nan_score_never_counts_as_best():
+    _, history, _ = _fit_with([2.0, math.nan, math.nan, 1.0])
+    assert history.stopped_early and history.rounds == 6 and history.best_round == 2
+
+
+def test_reconstruction_error_is_the_rms_over_the_hidden_entries_of_all_sequences():
+    model = _model()
+    model.fit(rounds=5, iterations=5)
+    flights = [np.asarray(synthetic_bat_flight(60, seed=s).sequences[0]) for s in (11, 12)]
+    observed = [hide_channels(flights[0], [1, 3], 30).numpy(), hide_channels(flights[1], [0], 10).numpy()]
+    score = ReconstructionError(observed, flights, rounds=3, iterations=10)(model)
+    squared, count = 0.0, 0
+    for seen, full in zip(observed, flights):
+        filled = reconstruct_missing(model, seen, rounds=3, iterations=10).filled.numpy()
+        hidden = np.isnan(seen)
+        squared += ((filled[hidden] - full[hidden]) ** 2).sum()
+        count += hidden.sum()
+    assert count == 2 * 30 + 50
+    assert score == pytest.approx(math.sqrt(squared / count), rel=1e-12)
+
+
+def test_bad_validation_input_is_named():
+    flight = np.asarray(synthetic_bat_flight(40, seed=1).sequences[0])
+    with pytest.raises(ValueError, match="one truth per held-out sequence"):
+        ReconstructionError([flight], [])
+    with pytest.raises(ValueError, match="observed .* but truth"):
+        ReconstructionError([flight[:, :3]], [flight])
+    with pytest.raises(ValueError, match="hide no entry"):
+        ReconstructionError([flight], [flight])
+    with pytest.raises(ValueError, match="every and patience"):
+        EarlyStopping(lambda m: 0.0, every=0)
+    with pytest.raises(ValueError, match="start must be a frame"):
+        hide_channels(flight, [0], 40)
+    with pytest.raises(ValueError, match="channels must be"):
+        hide_channels(flight, [99], 0)
+    model = _model()
+    wrong = np.full((10, model.data_dim + 1), 0.5)
+    wrong[5:, 0] = np.nan
+    with pytest.raises(ValueError, match=r"\(T, D="):
+        ReconstructionError([wrong], [np.ones_like(wrong)])(model)

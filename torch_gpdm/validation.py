@@ -1,0 +1,117 @@
+"""Early stopping on held-out data: a fit that keeps the model that predicts new frames best.
+
+The GPDM objective keeps falling long after the model stops improving: on synthetic flights with
+known noise the fit goes on by shrinking both noises below the data's, and a new flight's hidden
+channels are reconstructed worse after about 10-25 rounds (README, "What the tail buys"). A
+:class:`ReconstructionError` scores a model on held-out sequences with entries hidden; an
+:class:`EarlyStopping` passed to :func:`torch_gpdm.training.fit` scores the model every few rounds,
+stops once the score has not improved for ``patience`` checks, and leaves the model at its best
+check.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+import torch
+
+from .reconstruct import reconstruct_missing
+
+if TYPE_CHECKING:  # annotations only
+    from .model import GPDM
+
+__all__ = ["EarlyStopping", "ReconstructionError", "hide_channels"]
+
+
+def hide_channels(sequence, channels: Sequence[int], start: int):
+    """A copy of ``sequence (T, D)`` (array or tensor) with ``channels`` set to NaN from frame ``start``:
+    a held-out sequence whose hidden entries the model must reconstruct from the rest."""
+    hidden = torch.as_tensor(sequence).clone()
+    if hidden.ndim != 2:
+        raise ValueError(f"sequence must be (T, D), got shape {tuple(hidden.shape)}")
+    if not 0 <= start < hidden.shape[0]:
+        raise ValueError(f"start must be a frame of the sequence (0..{hidden.shape[0] - 1}), got {start}")
+    if not channels or any(not 0 <= c < hidden.shape[1] for c in channels):
+        raise ValueError(f"channels must be some of 0..{hidden.shape[1] - 1}, got {list(channels)}")
+    hidden[start:, list(channels)] = math.nan
+    return hidden
+
+
+class ReconstructionError:
+    """``score(model)``: RMS error of ``model``'s reconstruction (:func:`~torch_gpdm.reconstruct.reconstruct_missing`,
+    under the dynamics) of the held-out entries, in the data's units.
+
+    Args:
+        observed: held-out sequences ``(T_i, D)``, NaN where hidden (e.g. :func:`hide_channels`).
+        truth: the same sequences complete ``(T_i, D)``; the error is taken over the entries that are
+            NaN in ``observed`` and finite here.
+        rounds, iterations: the reconstruction's L-BFGS budget.
+    """
+
+    def __init__(self, observed: Sequence, truth: Sequence, *, rounds: int = 20, iterations: int = 50):
+        if len(observed) != len(truth) or not len(observed):
+            raise ValueError(f"need one truth per held-out sequence, got {len(observed)} and {len(truth)}")
+        self.observed, self.truth, self.hidden = [], [], []
+        for i, (seen, full) in enumerate(zip(observed, truth)):
+            seen, full = torch.as_tensor(seen, dtype=torch.float64), torch.as_tensor(full, dtype=torch.float64)
+            if seen.shape != full.shape:
+                raise ValueError(f"held-out sequence {i}: observed {tuple(seen.shape)} but truth {tuple(full.shape)}")
+            hidden = torch.isnan(seen) & torch.isfinite(full)
+            self.observed.append(seen)
+            self.truth.append(full)
+            self.hidden.append(hidden)
+        if not any(bool(h.any()) for h in self.hidden):
+            raise ValueError("the held-out sequences hide no entry that the truth has: nothing to score")
+        self.rounds, self.iterations = rounds, iterations
+
+    def __call__(self, model: GPDM) -> float:
+        squared, count = 0.0, 0
+        for seen, full, hidden in zip(self.observed, self.truth, self.hidden):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # jitter in a model mid-fit is the fit's to report
+                filled = reconstruct_missing(model, seen, rounds=self.rounds, iterations=self.iterations).filled
+            error = (filled.detach().cpu().to(torch.float64) - full)[hidden]
+            squared += float((error * error).sum())
+            count += int(hidden.sum())
+        return math.sqrt(squared / count)
+
+
+class EarlyStopping:
+    """Score a fit every ``every`` rounds with ``score(model) -> float`` (lower is better, e.g. a
+    :class:`ReconstructionError`), stop it once ``patience`` checks in a row have not beaten the
+    best, and leave the model at its best check (:func:`torch_gpdm.training.fit` does both).
+
+    After the fit, ``checks`` holds ``(round, score)`` and ``best_round`` the round kept."""
+
+    def __init__(self, score: Callable[[GPDM], float], *, every: int = 5, patience: int = 2):
+        if every < 1 or patience < 1:
+            raise ValueError(f"every and patience must be >= 1, got {every} and {patience}")
+        self.score, self.every, self.patience = score, every, patience
+        self.checks: list[tuple[int, float]] = []
+        self.best_round: int | None = None
+        self.best_score = math.inf
+        self._best_state: dict[str, torch.Tensor] | None = None
+        self._worse = 0
+
+    def after_round(self, rounds_done: int, model: GPDM, last: bool = False) -> bool:
+        """Check the model after ``rounds_done`` rounds (every ``every``-th, and the ``last``); whether to stop."""
+        if rounds_done % self.every and not last:
+            return False
+        value = float(self.score(model))
+        self.checks.append((rounds_done, value))
+        if value < self.best_score:  # a NaN score never wins
+            self.best_score, self.best_round, self._worse = value, rounds_done, 0
+            self._best_state = {name: p.detach().clone() for name, p in model.named_parameters()}
+            return False
+        self._worse += 1
+        return self._worse >= self.patience
+
+    def restore_best(self, model: GPDM) -> bool:
+        """Put the best check's parameters back into ``model``; whether they differ from its current ones."""
+        if self._best_state is None or self.best_round == (self.checks[-1][0] if self.checks else None):
+            return False
+        model.load_state_dict({**model.state_dict(), **self._best_state})
+        return True
