@@ -248,7 +248,7 @@ def fit(
         callback: called as ``callback(round, objective)`` after each round.
         early_stopping: a :class:`~torch_gpdm.validation.EarlyStopping` that scores the model on
             held-out data every few rounds, stops the fit when it stops improving and leaves the
-            model at its best check (its time counts in the fit's). A fresh one per fit.
+            model at its best check (its time counts in the fit's); its checks start afresh.
         threads: torch intra-op threads during the fit, restored afterwards. ``"auto"``: one
             thread for CPU models of at most ``SMALL_FIT_FRAMES`` frames, whose kernel matrices
             are too small to split (waking OpenMP threads for a 130 x 130 Cholesky cost more than
@@ -268,6 +268,8 @@ def fit(
         raise ValueError(f"rounds and iterations must be >= 1, got {rounds} and {iterations}")
     if learn_w and getattr(model, "shard", None) is not None:
         raise ValueError("learn_w is for fits on one process: a data-parallel fit sets w in closed form only")
+    if early_stopping is not None and getattr(model, "shard", None) is not None:
+        raise ValueError("early_stopping is for fits on one process: a rank holds only its shard's latents")
     lam = resolve_balance(balance, model.data_dim, model.latent_dim)
     with _intra_op_threads(_fit_threads(model, threads)):
         return _fit(model, schedule, lam, rounds, iterations, tol, update_w, learn_w, progress, callback,
@@ -278,6 +280,8 @@ def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, t
          learn_w: bool, progress: bool, callback, early_stopping: EarlyStopping | None) -> FitResult:
     weights = next((mode for mode, flags in WEIGHT_MODES.items() if flags == (update_w, learn_w)), "fixed")
     history = FitHistory(schedule=schedule, balance=lam, weights=weights)
+    if early_stopping is not None:
+        early_stopping.reset()
     start = time.perf_counter()
     latents, hypers = [model.X], model.hyperparameters() + ([model.log_w] if learn_w else [])
     blocks = [latents + hypers] if schedule == "joint" else [latents, hypers]

@@ -90,6 +90,10 @@ class EarlyStopping:
         if every < 1 or patience < 1:
             raise ValueError(f"every and patience must be >= 1, got {every} and {patience}")
         self.score, self.every, self.patience = score, every, patience
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every check (a fit starts with this)."""
         self.checks: list[tuple[int, float]] = []
         self.best_round: int | None = None
         self.best_score = math.inf

@@ -110,3 +110,14 @@ def test_bad_validation_input_is_named():
     wrong[5:, 0] = np.nan
     with pytest.raises(ValueError, match=r"\(T, D="):
         ReconstructionError([wrong], [np.ones_like(wrong)])(model)
+
+
+def test_a_second_fit_starts_its_checks_afresh_and_a_data_parallel_fit_is_refused():
+    model = _model()
+    stopper = EarlyStopping(_Scripted([3.0, 2.0, 1.0, 0.5]), every=2, patience=1)
+    model.fit(rounds=4, iterations=3, tol=0.0, early_stopping=stopper)
+    history = model.fit(rounds=4, iterations=3, tol=0.0, early_stopping=stopper).history
+    assert history.validation == [(2, 1.0), (4, 0.5)] and history.best_round == 4
+    model.shard = object()  # stands in for torch_gpdm.distributed's shard: refused before any work
+    with pytest.raises(ValueError, match="early_stopping is for fits on one process"):
+        model.fit(rounds=2, early_stopping=stopper)
