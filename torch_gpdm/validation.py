@@ -23,7 +23,7 @@ from .reconstruct import reconstruct_missing
 if TYPE_CHECKING:  # annotations only
     from .model import GPDM
 
-__all__ = ["EarlyStopping", "ReconstructionError", "hide_channels"]
+__all__ = ["EarlyStopping", "ReconstructionError", "alternate_channels_check", "hide_channels", "split_tails"]
 
 
 def hide_channels(sequence, channels: Sequence[int], start: int):
@@ -38,6 +38,41 @@ def hide_channels(sequence, channels: Sequence[int], start: int):
         raise ValueError(f"channels must be some of 0..{hidden.shape[1] - 1}, got {list(channels)}")
     hidden[start:, list(channels)] = math.nan
     return hidden
+
+
+def split_tails(sequences: Sequence, fraction: float, *, keep: int = 4) -> tuple[list, list]:
+    """Each sequence ``(T_i, D)`` split into its first frames, to fit, and its last ``fraction`` of frames,
+    held out: ``(fitted, held_out)``. A sequence too short to leave both parts ``keep`` frames stays whole
+    in the fit.
+
+    Raises:
+        ValueError: ``fraction`` outside (0, 0.5], or no sequence long enough to give a held-out part.
+    """
+    if not 0.0 < fraction <= 0.5:
+        raise ValueError(f"the held-out fraction must be in (0, 0.5], got {fraction}")
+    fitted, held_out = [], []
+    for sequence in sequences:
+        tail = int(round(fraction * len(sequence)))
+        if tail >= keep and len(sequence) - tail >= keep:
+            fitted.append(sequence[:-tail])
+            held_out.append(sequence[-tail:])
+        else:
+            fitted.append(sequence)
+    if not held_out:
+        longest = max((len(s) for s in sequences), default=0)
+        raise ValueError(f"no sequence is long enough to hold out {fraction:g} of it with {keep} frames on each side "
+                         f"(the longest has {longest} frames)")
+    return fitted, held_out
+
+
+def alternate_channels_check(pieces: Sequence, **options) -> ReconstructionError:
+    """A :class:`ReconstructionError` on held-out ``pieces (T_i, D)`` with every other channel
+    (the 2nd, 4th, ...) hidden over each piece's second half: the command line's ``--hold-out``."""
+    pieces = [torch.as_tensor(piece) for piece in pieces]
+    if any(piece.ndim != 2 or piece.shape[1] < 2 for piece in pieces):
+        raise ValueError("held-out pieces must be (T, D) with at least 2 channels (one seen, one hidden)")
+    observed = [hide_channels(piece, list(range(1, piece.shape[1], 2)), len(piece) // 2) for piece in pieces]
+    return ReconstructionError(observed, pieces, **options)
 
 
 class ReconstructionError:

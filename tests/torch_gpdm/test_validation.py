@@ -16,7 +16,7 @@ import torch
 from torch_gpdm import GPDM, EarlyStopping, ReconstructionError
 from torch_gpdm.datasets import synthetic_bat_flight
 from torch_gpdm.reconstruct import reconstruct_missing
-from torch_gpdm.validation import hide_channels
+from torch_gpdm.validation import alternate_channels_check, hide_channels, split_tails
 
 
 def _model() -> GPDM:
@@ -121,3 +121,23 @@ def test_a_second_fit_starts_its_checks_afresh_and_a_data_parallel_fit_is_refuse
     model.shard = object()  # stands in for torch_gpdm.distributed's shard: refused before any work
     with pytest.raises(ValueError, match="early_stopping is for fits on one process"):
         model.fit(rounds=2, early_stopping=stopper)
+
+
+def test_split_tails_holds_out_the_end_of_each_long_enough_sequence():
+    sequences = [np.arange(100.0).reshape(50, 2), np.arange(12.0).reshape(6, 2), np.arange(40.0).reshape(20, 2)]
+    fitted, held_out = split_tails(sequences, 0.2)
+    assert [len(s) for s in fitted] == [40, 6, 16] and [len(s) for s in held_out] == [10, 4]
+    np.testing.assert_array_equal(np.vstack([fitted[0], held_out[0]]), sequences[0])
+    with pytest.raises(ValueError, match="no sequence is long enough"):
+        split_tails([np.zeros((6, 2))], 0.2)
+    with pytest.raises(ValueError, match=r"in \(0, 0.5\]"):
+        split_tails(sequences, 0.6)
+
+
+def test_alternate_channels_check_hides_every_other_channel_over_each_second_half():
+    piece = np.arange(40.0).reshape(10, 4)
+    check = alternate_channels_check([piece])
+    hidden = np.isnan(check.observed[0].numpy())
+    expected = np.zeros((10, 4), dtype=bool)
+    expected[5:, [1, 3]] = True
+    np.testing.assert_array_equal(hidden, expected)

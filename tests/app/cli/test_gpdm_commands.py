@@ -57,6 +57,45 @@ def test_fit_learns_w_by_lbfgs_when_asked(tmp_path, weights):
     assert reports[weights]["final_objective"] != reports["closed-form"]["final_objective"]
 
 
+def test_fit_stops_early_on_the_held_out_ends_of_its_sequences(tmp_path):
+    """--early-stopping holds out the last --hold-out of each sequence: the model is fitted on the rest
+    (80 frames, 20 held out), the checkpoint is the kept round's model (its objective, reloaded, is the
+    report's) and the checks are the held-out ends' reconstruction errors, computed here again."""
+    from torch_gpdm.validation import alternate_channels_check
+
+    data = tmp_path / "walk.npy"
+    values = _cycle(frames=100)
+    np.save(data, values)
+    out, report = tmp_path / "m.pt", tmp_path / "fit.json"
+    assert main(["fit", str(data), "--latent-dim", "2", "--rounds", "6", "--tol", "0", "--early-stopping", "2", "1",
+                 "--out", str(out), "--report", str(report)]) == 0
+    fields = json.loads(report.read_text())
+    assert fields["frames"] == 80 and fields["held_out_frames"] == 20
+    assert [r for r, _ in fields["validation"]][:1] == [2] and fields["best_round"] in (2, 4, 6)
+    model = GPDM.load(out)
+    assert model.neg_log_posterior().item() == pytest.approx(fields["final_objective"], rel=1e-12)
+    kept = dict(fields["validation"])[fields["best_round"]]
+    assert alternate_channels_check([values[80:]])(model) == pytest.approx(kept, rel=1e-9)
+    assert kept == min(v for _, v in fields["validation"])
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--hold-out", "0.2"], "give --early-stopping"),
+    (["--early-stopping", "2", "1", "--hold-out", "0.6"], "at most 0.5"),
+    (["--early-stopping", "0", "1"], "--early-stopping"),
+])
+def test_bad_early_stopping_options_are_named(tmp_path, capsys, options, message):
+    data = tmp_path / "walk.npy"
+    np.save(data, _cycle())
+    try:  # a usage error exits from argparse, a bad combination returns the error code
+        code = main(["fit", str(data), "--out", str(tmp_path / "m.pt"), *options])
+    except SystemExit as stop:
+        code = stop.code
+    assert code not in (0, None)
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "m.pt").exists()
+
+
 def test_fit_first_order_position_rbf_from_csv(tmp_path):
     data = tmp_path / "plain.csv"
     values = _cycle(dims=4)

@@ -67,6 +67,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def held_out_fraction(text: str) -> float:
+    """A fraction of each sequence to hold out: in (0, 0.5]."""
+    value = positive_float(text)
+    if value > 0.5:
+        raise argparse.ArgumentTypeError(f"must be at most 0.5 (half of each sequence), got {text}")
+    return value
+
+
 #: the longest duration an option takes, seconds (a day)
 MAX_SECONDS = 86_400.0
 

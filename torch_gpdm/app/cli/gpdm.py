@@ -14,17 +14,39 @@ import torch.distributed as dist
 
 from torch_gpdm import __version__
 from torch_gpdm.datasets import has_marker_header, load_motion
-from torch_gpdm.distributed import environment_world_size, init_from_environment, shard_model
+from torch_gpdm.distributed import (
+    environment_world_size,
+    init_from_environment,
+    shard_model,
+)
 from torch_gpdm.files import write_csv, write_json
 from torch_gpdm.kernels import DYNAMICS_KERNELS
 from torch_gpdm.model import GPDM
 from torch_gpdm.sparse import INDUCING_INITS
 from torch_gpdm.training import SCHEDULES, WEIGHT_MODES, fit, weight_options
+from torch_gpdm.validation import EarlyStopping, alternate_channels_check, split_tails
 
-from .arguments import balance, device_name, frame_range, nonnegative_float, nonnegative_int, positive_int
-from .outputs import Output, RunLock, check_outputs, is_checkpoint_file, not_binary_output
+from .arguments import (
+    balance,
+    device_name,
+    frame_range,
+    held_out_fraction,
+    nonnegative_float,
+    nonnegative_int,
+    positive_int,
+)
+from .outputs import (
+    Output,
+    RunLock,
+    check_outputs,
+    is_checkpoint_file,
+    not_binary_output,
+)
 
 log = logging.getLogger("torch_gpdm.cli.gpdm")
+
+#: the fraction of each sequence ``fit --early-stopping`` holds out when ``--hold-out`` is not given
+DEFAULT_HOLD_OUT = 0.2
 
 def _load_data(args) -> MotionData:  # noqa: F821 - documented type
     options = {}
@@ -54,7 +76,7 @@ def _load_data(args) -> MotionData:  # noqa: F821 - documented type
     return data
 
 
-def _fit_model(sequences, channels, args, *, progress: bool, distributed: bool = False):
+def _fit_model(sequences, channels, args, *, progress: bool, distributed: bool = False, early_stopping=None):
     device = args.device
     if distributed and torch.device(device).type == "cuda":  # one GPU per rank
         device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
@@ -81,6 +103,7 @@ def _fit_model(sequences, channels, args, *, progress: bool, distributed: bool =
         tol=args.tol,
         **weight_options(args.weights),
         progress=progress,
+        early_stopping=early_stopping,
     )
 
 
@@ -121,16 +144,28 @@ def cmd_fit(args) -> int:
     if world > 1 and args.weights != "closed-form":
         raise ValueError(f"--weights {args.weights} is for fits on one process: a data-parallel fit sets w in "
                          "closed form only")
+    if args.hold_out is not None and args.early_stopping is None:
+        raise ValueError("--hold-out sets what --early-stopping checks on: give --early-stopping EVERY PATIENCE too")
+    if args.early_stopping is not None and world > 1:
+        raise ValueError(f"--early-stopping is for fits on one process, not {world}: a rank holds only its shard")
     data = _load_data(args)
+    sequences, stopper, held_out = data.sequences, None, 0
+    if args.early_stopping is not None:
+        sequences, pieces = split_tails(data.sequences, args.hold_out or DEFAULT_HOLD_OUT)
+        every, patience = args.early_stopping
+        stopper = EarlyStopping(alternate_channels_check(pieces), every=every, patience=patience)
+        held_out = sum(len(piece) for piece in pieces)
     rank, world = init_from_environment(device=args.device)
     try:
         start = time.perf_counter()
-        model, history = _fit_model(data.sequences, data.channels, args, progress=args.progress and rank == 0,
-                                    distributed=world > 1)
+        model, history = _fit_model(sequences, data.channels, args, progress=args.progress and rank == 0,
+                                    distributed=world > 1, early_stopping=stopper)
         seconds = time.perf_counter() - start
         if rank == 0:  # every rank holds the same model: one writes it
             report = _report(model, history, str(args.data), seconds)
             report["processes"] = world
+            if stopper is not None:
+                report["held_out_frames"] = held_out
             model.save(args.out, metadata={"source": str(args.data), "frame_rate": data.frame_rate, "fit": report})
             if args.report:
                 write_json(args.report, report)
@@ -139,10 +174,12 @@ def cmd_fit(args) -> int:
             dist.destroy_process_group()
     if rank != 0:
         return 0
+    kept = (f"; kept round {history.best_round} (held-out error {min(v for _, v in history.validation):.4g}"
+            f"{', stopped early' if history.stopped_early else ''})") if history.validation else ""
     print(
         f"fitted {model.n_frames} frames x {model.data_dim} dims -> q={model.latent_dim}: objective "
         f"{history.final_objective:.6f} (balance {history.balance:g}) in {history.rounds} rounds, "
-        f"{seconds:.2f} s" + (f" on {world} processes" if world > 1 else "") + f"; wrote {args.out}"
+        f"{seconds:.2f} s" + (f" on {world} processes" if world > 1 else "") + kept + f"; wrote {args.out}"
     )
     return 0
 
@@ -267,6 +304,13 @@ def register(commands) -> None:
     fit_parser.add_argument("--markers", nargs="+", help="bat CSV or C3D: markers to use (e.g. shdR elbR wstR)")
     fit_parser.add_argument("--columns", nargs="+", help="plain CSV: columns to use")
     fit_parser.add_argument("--asf", type=Path, help="AMC: the skeleton's ASF file, for channel names")
+    fit_parser.add_argument("--early-stopping", type=positive_int, nargs=2, metavar=("EVERY", "PATIENCE"),
+                            help="hold out the end of each sequence (--hold-out), check the model's reconstruction of "
+                            "its hidden channels every EVERY rounds, stop after PATIENCE checks without a better "
+                            "one and keep the best (torch_gpdm.EarlyStopping)")
+    fit_parser.add_argument("--hold-out", type=held_out_fraction, metavar="FRACTION",
+                            help=f"with --early-stopping: the fraction of each sequence held out from the fit "
+                            f"(default {DEFAULT_HOLD_OUT:g}); every other channel is hidden over its second half")
     fit_parser.set_defaults(run=cmd_fit)
 
     sim_parser = commands.add_parser("simulate", help="simulate a trained model past its training data")
