@@ -281,7 +281,7 @@ def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, t
     weights = next((mode for mode, flags in WEIGHT_MODES.items() if flags == (update_w, learn_w)), "fixed")
     history = FitHistory(schedule=schedule, balance=lam, weights=weights)
     if early_stopping is not None:
-        early_stopping.reset()
+        early_stopping.reset(model)
     start = time.perf_counter()
     latents, hypers = [model.X], model.hyperparameters() + ([model.log_w] if learn_w else [])
     blocks = [latents + hypers] if schedule == "joint" else [latents, hypers]

@@ -11,6 +11,7 @@ check.
 
 from __future__ import annotations
 
+import logging
 import math
 import warnings
 from collections.abc import Callable, Sequence
@@ -18,10 +19,13 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from .errors import GPDMNumericalError
 from .reconstruct import reconstruct_missing
 
 if TYPE_CHECKING:  # annotations only
     from .model import GPDM
+
+log = logging.getLogger(__name__)
 
 __all__ = ["EarlyStopping", "ReconstructionError", "alternate_channels_check", "hide_channels", "split_tails"]
 
@@ -102,6 +106,13 @@ class ReconstructionError:
             raise ValueError("the held-out sequences hide no entry that the truth has: nothing to score")
         self.rounds, self.iterations = rounds, iterations
 
+    def check(self, model: GPDM) -> None:
+        """Raise ``ValueError`` if the held-out sequences do not have ``model``'s channels."""
+        for i, seen in enumerate(self.observed):
+            if seen.ndim != 2 or seen.shape[1] != model.data_dim:
+                raise ValueError(f"held-out sequence {i} must be (T, D={model.data_dim}), "
+                                 f"got shape {tuple(seen.shape)}")
+
     def __call__(self, model: GPDM) -> float:
         squared, count = 0.0, 0
         for seen, full, hidden in zip(self.observed, self.truth, self.hidden):
@@ -127,8 +138,11 @@ class EarlyStopping:
         self.score, self.every, self.patience = score, every, patience
         self.reset()
 
-    def reset(self) -> None:
-        """Forget every check (a fit starts with this)."""
+    def reset(self, model: GPDM | None = None) -> None:
+        """Forget every check, and check that the score fits ``model`` (a fit starts with this, so that
+        held-out data of the wrong shape is an error before the first round, not after it)."""
+        if model is not None and hasattr(self.score, "check"):
+            self.score.check(model)
         self.checks: list[tuple[int, float]] = []
         self.best_round: int | None = None
         self.best_score = math.inf
@@ -139,7 +153,12 @@ class EarlyStopping:
         """Check the model after ``rounds_done`` rounds (every ``every``-th, and the ``last``); whether to stop."""
         if rounds_done % self.every and not last:
             return False
-        value = float(self.score(model))
+        try:
+            value = float(self.score(model))
+        except (GPDMNumericalError, torch.linalg.LinAlgError) as error:  # the fit goes on; this check cannot win
+            log.warning("early stopping: the check after round %d failed (%s); it counts as no improvement",
+                        rounds_done, error)
+            value = math.nan
         self.checks.append((rounds_done, value))
         if value < self.best_score:  # a NaN score never wins
             self.best_score, self.best_round, self._worse = value, rounds_done, 0

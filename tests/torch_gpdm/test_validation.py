@@ -108,8 +108,27 @@ def test_bad_validation_input_is_named():
     model = _model()
     wrong = np.full((10, model.data_dim + 1), 0.5)
     wrong[5:, 0] = np.nan
-    with pytest.raises(ValueError, match=r"\(T, D="):
-        ReconstructionError([wrong], [np.ones_like(wrong)])(model)
+    before = model.X.detach().clone()
+    with pytest.raises(ValueError, match=r"\(T, D="):  # before any round: the model has not moved
+        model.fit(rounds=3, early_stopping=EarlyStopping(ReconstructionError([wrong], [np.ones_like(wrong)])))
+    torch.testing.assert_close(model.X.detach(), before, rtol=0, atol=0)
+
+
+def test_a_check_that_fails_numerically_counts_as_no_improvement(caplog):
+    from torch_gpdm import GPDMNumericalError
+
+    def score(model, calls=[]):
+        calls.append(1)
+        if len(calls) == 2:
+            raise GPDMNumericalError("the kernel matrix cannot be factored")
+        return 1.0 / len(calls)
+
+    model = _model()
+    with caplog.at_level("WARNING", logger="torch_gpdm.validation"):
+        history = model.fit(rounds=6, iterations=3, tol=0.0,
+                            early_stopping=EarlyStopping(score, every=2, patience=2)).history
+    assert [r for r, _ in history.validation] == [2, 4, 6] and math.isnan(history.validation[1][1])
+    assert history.best_round == 6 and "check after round 4 failed" in caplog.text
 
 
 def test_a_second_fit_starts_its_checks_afresh_and_a_data_parallel_fit_is_refused():
