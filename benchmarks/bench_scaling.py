@@ -39,6 +39,7 @@ import torch
 
 from torch_gpdm import GPDM, EarlyStopping, ReconstructionError, fit
 from torch_gpdm.datasets import load_bat_csv, load_cmu35, synthetic_bat_flight
+from torch_gpdm.validation import hide_channels
 
 from _common import SHARED_DATA, emit, require
 
@@ -110,13 +111,8 @@ def held_out_flight(seed: int = TEST_SEED) -> tuple[np.ndarray, np.ndarray, np.n
     without its 0.5 degree noise, the truth a model should recover."""
     noisy = np.asarray(synthetic_bat_flight(400, seed=seed).sequences[0])
     clean = np.asarray(synthetic_bat_flight(400, seed=seed, noise=0.0).sequences[0])
-    observed = noisy.copy()
-    observed[200:, _hidden_channels(noisy)] = np.nan
+    observed = hide_channels(noisy, list(range(1, noisy.shape[1], 2)), 200).numpy()
     return observed, noisy, clean
-
-
-def _hidden_channels(values: np.ndarray) -> np.ndarray:
-    return np.arange(values.shape[1]) % 2 == 1
 
 
 def held_out_errors(model: GPDM, flight) -> dict:
@@ -128,9 +124,9 @@ def held_out_errors(model: GPDM, flight) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         filled = reconstruct_missing(model, observed).filled.numpy()
-    hidden = _hidden_channels(noisy)
-    return {"rms": round(float(np.sqrt(((filled[200:, hidden] - noisy[200:, hidden]) ** 2).mean())), 4),
-            "rms_to_noise_free": round(float(np.sqrt(((filled[200:, hidden] - clean[200:, hidden]) ** 2).mean())), 4)}
+    hidden = np.isnan(observed)
+    return {"rms": round(float(np.sqrt(((filled[hidden] - noisy[hidden]) ** 2).mean())), 4),
+            "rms_to_noise_free": round(float(np.sqrt(((filled[hidden] - clean[hidden]) ** 2).mean())), 4)}
 
 
 def noise_sd(kernel) -> float:

@@ -204,12 +204,18 @@ def _round_objective(model: GPDM, balance: float, last: LBFGS, clean: bool) -> f
     return _objective_or_nan(model, balance)
 
 
-def _keep_best(model: GPDM, early_stopping: EarlyStopping, history: FitHistory) -> None:
+def _restore(model: GPDM, snapshot: dict[str, torch.Tensor]) -> None:
+    model.load_state_dict({**model.state_dict(), **snapshot})
+
+
+def _keep_best(model: GPDM, early_stopping: EarlyStopping, history: FitHistory,
+               best: dict[str, torch.Tensor] | None) -> None:
     """After the rounds: check the last round if no check saw it, put the best check's parameters
-    back, and record the checks in ``history``."""
+    (``best``, the snapshot of that round) back, and record the checks in ``history``."""
     if not early_stopping.checks or early_stopping.checks[-1][0] != history.rounds:
         early_stopping.after_round(history.rounds, model, last=True)
-    early_stopping.restore_best(model)
+    if best is not None and early_stopping.best_round != history.rounds:
+        _restore(model, best)
     history.validation, history.best_round = list(early_stopping.checks), early_stopping.best_round
     log.info("early stopping: kept round %s of %d (held-out score %.6g; checks %s)", history.best_round,
              history.rounds, early_stopping.best_score, ", ".join(f"{r}: {v:.4g}" for r, v in early_stopping.checks))
@@ -301,6 +307,7 @@ def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, t
         )
     history.objective.append(current)
     good = _snapshot(model)
+    best = None  # early stopping: the snapshot of the best check's round
     bar = tqdm(range(rounds), desc=f"GPDM fit ({schedule})", disable=not progress, leave=False)
     try:
         for round_index in bar:
@@ -315,7 +322,7 @@ def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, t
             previous, current = current, _round_objective(model, lam, optimisers[-1],
                                                           history.failed_evaluations == failures_before)
             if not (_all_finite(model) and math.isfinite(current)):
-                model.load_state_dict({**model.state_dict(), **good})
+                _restore(model, good)
                 raise GPDMNumericalError(
                     f"the fit diverged in round {round_index + 1} (non-finite parameters or objective); the "
                     "model was restored to its last finite state. Try balance='auto', fewer latent "
@@ -330,12 +337,15 @@ def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, t
             if abs(previous - current) < tol * (1.0 + abs(current)):
                 history.converged = True
                 break
-            if early_stopping is not None and early_stopping.after_round(history.rounds, model,
-                                                                         last=history.rounds == rounds):
-                history.stopped_early = True
-                break
+            if early_stopping is not None:
+                stop = early_stopping.after_round(history.rounds, model, last=history.rounds == rounds)
+                if early_stopping.best_round == history.rounds:
+                    best = good
+                if stop:
+                    history.stopped_early = True
+                    break
         if early_stopping is not None:
-            _keep_best(model, early_stopping, history)
+            _keep_best(model, early_stopping, history, best)
     finally:
         bar.close()
         model.log_w.requires_grad_(True)

@@ -128,7 +128,7 @@ class ReconstructionError:
 class EarlyStopping:
     """Score a fit every ``every`` rounds with ``score(model) -> float`` (lower is better, e.g. a
     :class:`ReconstructionError`), stop it once ``patience`` checks in a row have not beaten the
-    best, and leave the model at its best check (:func:`torch_gpdm.training.fit` does both).
+    best; :func:`torch_gpdm.training.fit` stops there and leaves the model at its best check.
 
     After the fit, ``checks`` holds ``(round, score)`` and ``best_round`` the round kept."""
 
@@ -146,7 +146,6 @@ class EarlyStopping:
         self.checks: list[tuple[int, float]] = []
         self.best_round: int | None = None
         self.best_score = math.inf
-        self._best_state: dict[str, torch.Tensor] | None = None
         self._worse = 0
 
     def after_round(self, rounds_done: int, model: GPDM, last: bool = False) -> bool:
@@ -162,14 +161,6 @@ class EarlyStopping:
         self.checks.append((rounds_done, value))
         if value < self.best_score:  # a NaN score never wins
             self.best_score, self.best_round, self._worse = value, rounds_done, 0
-            self._best_state = {name: p.detach().clone() for name, p in model.named_parameters()}
             return False
         self._worse += 1
         return self._worse >= self.patience
-
-    def restore_best(self, model: GPDM) -> bool:
-        """Put the best check's parameters back into ``model``; whether they differ from its current ones."""
-        if self._best_state is None or self.best_round == (self.checks[-1][0] if self.checks else None):
-            return False
-        model.load_state_dict({**model.state_dict(), **self._best_state})
-        return True

@@ -14,11 +14,7 @@ import torch.distributed as dist
 
 from torch_gpdm import __version__
 from torch_gpdm.datasets import has_marker_header, load_motion
-from torch_gpdm.distributed import (
-    environment_world_size,
-    init_from_environment,
-    shard_model,
-)
+from torch_gpdm.distributed import environment_world_size, init_from_environment, shard_model
 from torch_gpdm.files import write_csv, write_json
 from torch_gpdm.kernels import DYNAMICS_KERNELS
 from torch_gpdm.model import GPDM
@@ -35,13 +31,7 @@ from .arguments import (
     nonnegative_int,
     positive_int,
 )
-from .outputs import (
-    Output,
-    RunLock,
-    check_outputs,
-    is_checkpoint_file,
-    not_binary_output,
-)
+from .outputs import Output, RunLock, check_outputs, is_checkpoint_file, not_binary_output
 
 log = logging.getLogger("torch_gpdm.cli.gpdm")
 
@@ -174,8 +164,10 @@ def cmd_fit(args) -> int:
             dist.destroy_process_group()
     if rank != 0:
         return 0
-    kept = (f"; kept round {history.best_round} (held-out error {min(v for _, v in history.validation):.4g}"
-            f"{', stopped early' if history.stopped_early else ''})") if history.validation else ""
+    kept = ""
+    if history.best_round is not None:  # the best check's score (a failed check is NaN and never the best)
+        kept = (f"; kept round {history.best_round} (held-out error {dict(history.validation)[history.best_round]:.4g}"
+                f"{', stopped early' if history.stopped_early else ''})")
     print(
         f"fitted {model.n_frames} frames x {model.data_dim} dims -> q={model.latent_dim}: objective "
         f"{history.final_objective:.6f} (balance {history.balance:g}) in {history.rounds} rounds, "
