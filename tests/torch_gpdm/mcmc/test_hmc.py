@@ -110,12 +110,21 @@ def test_correlated_2d_gaussian_ks_slow_band_rule():
 
 def test_dual_averaging_reaches_its_target_acceptance():
     # In 50 dimensions the acceptance falls smoothly with the step size (in 2 it is a cliff).
+    # Dual averaging (Hoffman & Gelman 2014, Alg. 5) drives h_bar, the warm-up's averaged error
+    # target - acceptance, to zero. Sampling then uses the averaged log step size, whose acceptance
+    # can sit below the target where the acceptance is convex in the log step: at 0.6 here,
+    # 0.47-0.57 over seeds 9-14 (0.52 mean, with 300 or 1000 warm-up transitions); at 0.9, 0.90.
     sd, log_prob = ill_conditioned()
     initial = sd * torch.randn(4, 50, dtype=torch.float64, generator=seeded(9))
+    acceptances = []
     for target in (0.6, 0.9):
         result = run_hmc(log_prob, initial, samples=200, warmup=300, n_steps=5, target_accept=target,
                          inverse_mass=sd * sd, generator=seeded(10))
-        assert result.summary()["acceptance"] == pytest.approx(target, abs=0.08)
+        assert result.state.dual.h_bar.abs().max() < 0.02  # every chain's warm-up met the target
+        acceptances.append(result.summary()["acceptance"])
+    assert acceptances[0] < acceptances[1]
+    assert acceptances[0] == pytest.approx(0.6, abs=0.15)
+    assert acceptances[1] == pytest.approx(0.9, abs=0.03)
 
 
 # In 2-D the acceptance stays near 1 up to the leapfrog's stability limit, so the band rule
