@@ -211,18 +211,31 @@ def test_a_wingbeat_long_gap_is_filled_far_better_than_by_interpolation(trained_
 
 def test_the_flights_own_offset_is_averaged_over_frames_not_taken_from_one(trained_prior):
     """The tip sits 0.4 off the training flights' (its own marker placement) and carries marker noise
-    in every frame: the offset averaged over frames either side of the gap carries less of the two
-    edge frames' noise into the gap than each edge frame's own residual."""
+    in every frame: the offset averaged over 6 frames either side of the gap carries less of the
+    frames' noise into the gap than the two edge frames' own residuals (1/sqrt(6) of it, for
+    independent noise). Measured as the fill's change when the noise is added, over four draws of
+    it, so that the GP's own fill error on this unseen flight (the same with and without noise)
+    does not decide the comparison."""
     markers, _, _, _ = _flight(40, 0.5, seed=10)
-    generator = torch.Generator().manual_seed(11)
     rotation, _ = body_frames(markers[:, :3])
     markers[:, 4] += 0.4 * rotation[:, :, 2]  # off the loop by 0.4 along the body's z axis
     truth = markers.clone()
-    markers[:, 4] += 0.1 * torch.randn(markers[:, 4].shape, generator=generator, dtype=torch.float64)
-    markers[15:27, 4] = float("nan")
     prior = BodyFramePrior(trained_prior, [0, 1, 2], [3, 4])
-    errors = {k: float((prior.fill(markers, offset_frames=k)[15:27, 4] - truth[15:27, 4]).norm(dim=-1).median())
-              for k in (0, 6)}
-    assert errors[6] < 0.5 * errors[0] and errors[6] < 0.25, errors
+    clean = truth.clone()
+    clean[15:27, 4] = float("nan")
+    clean_fill = {k: prior.fill(clean, offset_frames=k)[15:27, 4] for k in (0, 6)}
+    carried, errors = {0: [], 6: []}, {0: [], 6: []}
+    for seed in range(11, 15):
+        generator = torch.Generator().manual_seed(seed)
+        markers = truth + 0.0
+        markers[:, 4] += 0.1 * torch.randn(markers[:, 4].shape, generator=generator, dtype=torch.float64)
+        markers[15:27, 4] = float("nan")
+        for k in (0, 6):
+            filled = prior.fill(markers, offset_frames=k)[15:27, 4]
+            carried[k].append(float((filled - clean_fill[k]).norm(dim=-1).median()))
+            errors[k].append(float((filled - truth[15:27, 4]).norm(dim=-1).median()))
+    mean = {k: sum(v) / len(v) for k, v in carried.items()}
+    assert mean[6] < 0.6 * mean[0], carried
+    assert sum(errors[6]) / len(errors[6]) < 0.25, errors
     with pytest.raises(ValueError, match="offset_frames"):
         prior.fill(markers, offset_frames=-1)
