@@ -108,15 +108,23 @@ def test_velocity_labels_keep_a_flight_the_prior_models(flight):  # noqa: F811
     assert float(((result.markers - flight["truth"]) ** 2).mean().sqrt()) <= BOUND
 
 
-@pytest.mark.parametrize("seed", [5, 6])
-def test_velocity_labels_on_a_flight_the_prior_has_not_seen(flight, seed):  # noqa: F811
+def test_velocity_labels_on_a_flight_the_prior_has_not_seen(flight):  # noqa: F811
     """A flight beating faster and wider than the prior's (``_other_flight``): the prior's
-    predictions miss by more than the markers' own motion, so its labels go wrong (about 80 %
-    right); each marker's velocity, checked by the prior's shapes, labels it: at least 95 %
-    right, most markers labelled."""
+    predictions miss by more than the markers' own motion, so its labels go wrong; each marker's
+    velocity, checked by the prior's shapes, labels it. Over six shuffles of the points (one
+    shuffle's score ranges widely: 0.76-0.99 right with velocity labels, 0.62-0.87 without): 0.93
+    right on average against 0.74, and most markers labelled."""
     observed = _other_flight(flight["tree"])
-    _, (right, labelled) = _track_shuffled(flight, observed, seed=seed, velocity_labels=True)
-    assert right >= 0.95 and labelled >= 0.5
+    right_with, labelled_with, right_without = [], [], []
+    for seed in range(6):
+        _, (right, labelled) = _track_shuffled(flight, observed, seed=seed, velocity_labels=True)
+        right_with.append(right)
+        labelled_with.append(labelled)
+        right_without.append(_track_shuffled(flight, observed, seed=seed, velocity_labels=False)[1][0])
+    mean = {name: sum(v) / len(v) for name, v in
+            (("right", right_with), ("labelled", labelled_with), ("right without", right_without))}
+    assert mean["right"] >= 0.9 and mean["right"] >= mean["right without"] + 0.1, mean
+    assert mean["labelled"] >= 0.5, mean
 
 
 @pytest.mark.parametrize("seed", range(4))
