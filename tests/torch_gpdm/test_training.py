@@ -141,9 +141,12 @@ def test_learned_w_moves_and_the_objective_falls(update_w, inducing):
 def test_learned_w_converges_to_the_closed_form():
     """Run to convergence with ``ln w`` in the L-BFGS block: there w must be the closed-form maximiser of
     ``docs/gpdm-objective.md`` (what ``update_w`` computes) and the autograd gradient for ``ln w``
-    vanish. A wrong hand-written gradient for ``ln w`` would move w off the closed form each round."""
-    model = _cycle_model()
-    result = fit(model, rounds=600, iterations=10, learn_w=True, tol=1e-12)
+    vanish. A wrong hand-written gradient for ``ln w`` would move w off the closed form each round.
+    First-order dynamics: with the second-order model's, the dynamics kernel can shrink towards its
+    box for thousands of rounds (it did on an AVX-512 machine), so that the fit never converges."""
+    sequences, _, _ = ref.circle_cycle(5, lengths=(50,), D=6)
+    model = GPDM(sequences, 2, order=1)
+    result = fit(model, rounds=1000, iterations=10, learn_w=True, tol=1e-12)
     assert result.history.converged
     learned = model.w.detach().clone()
     model.zero_grad()
