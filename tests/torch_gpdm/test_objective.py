@@ -409,7 +409,8 @@ def test_cached_evaluation_is_the_fresh_one(walk):
         arrays = model.to_wang()
         expected = ref.neg_log_posterior(arrays["Y"], arrays["X"], arrays["theta"][0], arrays["thetad"][0],
                                          arrays["w"][:, 0], arrays["segments"], arrays["model_type"])
-        assert float(value) == pytest.approx(expected, rel=1e-12)
+        # numpy (OpenBLAS) against torch (MKL): another summation order; 1.7e-12 apart on an AVX-512 machine
+        assert float(value) == pytest.approx(expected, rel=1e-10)
 
     check(2)  # nothing cached yet
     with torch.no_grad():
