@@ -182,7 +182,7 @@ def test_each_rounds_objective_is_the_models_objective(case):
         learn_w=case == "learned w", callback=callback)
     assert len(recorded) >= 2
     # With beta on the box, K_Y's condition number is ~1.7e7: two correct evaluations may differ by
-    # cond * eps ~ 2e-9 relative (1.2e-10 seen on an AVX-512 machine, against the numpy reference).
+    # cond * eps ~ 2e-9 relative (1.1e-10 seen on an AVX-512 machine, against the numpy reference).
     tolerance = 1e-9 if case == "beta at the box" else 1e-10
     for objective, again in recorded:
         assert objective == pytest.approx(again, rel=tolerance)

@@ -111,9 +111,10 @@ def test_velocity_labels_keep_a_flight_the_prior_models(flight):  # noqa: F811
 def test_velocity_labels_on_a_flight_the_prior_has_not_seen(flight):  # noqa: F811
     """A flight beating faster and wider than the prior's (``_other_flight``): the prior's
     predictions miss by more than the markers' own motion, so its labels go wrong; each marker's
-    velocity, checked by the prior's shapes, labels it. Over six shuffles of the points (one
-    shuffle's score ranges widely: 0.76-0.99 right with velocity labels, 0.62-0.87 without): 0.93
-    right on average against 0.74, and most markers labelled."""
+    velocity, checked by the prior's shapes, labels it. Over six shuffles of the points, since one
+    shuffle's score ranges widely (0.91-0.99 right with velocity labels, 0.48-0.95 without): 0.96
+    right on average against 0.73, and most markers labelled (0.93 against 0.74, from 0.76-0.99,
+    when the prior's fit took another path at round-off)."""
     observed = _other_flight(flight["tree"])
     right_with, labelled_with, right_without = [], [], []
     for seed in range(6):
