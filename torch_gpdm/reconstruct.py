@@ -16,6 +16,14 @@ the fitted latents. The model's own latents and hyperparameters stay fixed.
 With ``offset=True`` the filled entries also get the sequence's own offset from the model
 (:func:`sequence_offset`): a new sequence sits off the training manifold by a roughly constant
 amount per channel (posture, marker placement), which its observed entries show.
+
+With ``sequence_noise=True`` each channel's predictive variance also gets the sequence's own noise
+``s_d^2`` (:func:`excess_noise`): the training noise says how far the *training* data sit from
+the map, and a model whose noise precision is on its bound (1e6) would otherwise pay
+``r^2 / 1e-6`` for a new flight's residual ``r`` near the manifold and far less where the predictive
+variance is large, so the latents would run off the manifold (measured on a test flight 0.4 off
+the training loop: latents 30-470 from where the clean flight puts them, against a spread of 1).
+``s_d^2`` is estimated at the start latents and again after each of ``noise_refits`` fits.
 """
 
 from __future__ import annotations
@@ -28,8 +36,8 @@ import torch
 
 from .predict import ObservationMap
 
-__all__ = ["Reconstruction", "checked_observations", "fill_missing", "nearest_rows", "reconstruct_missing",
-           "sequence_offset"]
+__all__ = ["Reconstruction", "checked_observations", "excess_noise", "fill_missing", "nearest_rows",
+           "reconstruct_missing", "sequence_offset"]
 
 #: entries of the (frames, training frames, channels) differences a nearest-frame search holds at once
 SEARCH_BLOCK = 1 << 24
@@ -50,7 +58,8 @@ class Reconstruction:
     """``latents (T, q)``; ``mean``/``variance (T, D)`` the observation map there (data units);
     ``filled (T, D)`` the input with its missing entries replaced by ``mean + offset``; ``objective``
     the final value of the module docstring's objective; ``offset (D,)`` the sequence's offset
-    (:func:`sequence_offset`; zeros unless asked for)."""
+    (:func:`sequence_offset`; zeros unless asked for); ``noise (D,)`` the sequence's own noise
+    variance the fit added (:func:`excess_noise`; zeros unless asked for)."""
 
     latents: torch.Tensor
     mean: torch.Tensor
@@ -58,6 +67,7 @@ class Reconstruction:
     filled: torch.Tensor
     objective: float
     offset: torch.Tensor
+    noise: torch.Tensor
 
 
 def _start(model, observe: ObservationMap, observed: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
@@ -125,6 +135,21 @@ def sequence_offset(observed: torch.Tensor, seen: torch.Tensor, mean: torch.Tens
     return offset
 
 
+def excess_noise(observed: torch.Tensor, seen: torch.Tensor, mean: torch.Tensor,
+                 variance: torch.Tensor) -> torch.Tensor:
+    """A new sequence's own noise variance ``s^2 (D,)`` about a model's ``mean``/``variance (T, D)``
+    (data units): per channel, the mean over its observed entries of ``r_td^2 - v_td``, not below 0.
+
+    For ``y_td = mean_td + e_td`` with ``e_td ~ N(0, v_td + s_d^2)`` this is the moment estimate of
+    ``s_d^2``; a sequence the model explains to within its own noise gets about zero. A channel
+    never seen gets zero.
+    """
+    weight = seen.to(mean.dtype)
+    zero = torch.zeros((), dtype=mean.dtype, device=mean.device)
+    excess = torch.where(seen, (observed - mean) ** 2 - variance, zero)
+    return (excess.sum(0) / weight.sum(0).clamp(min=1)).clamp(min=0)
+
+
 def fill_missing(observed: torch.Tensor, seen: torch.Tensor, mean: torch.Tensor,
                  offset: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """``observed (T, D)`` with its unseen entries replaced by the model's ``mean (T, D)``, plus the
@@ -134,7 +159,8 @@ def fill_missing(observed: torch.Tensor, seen: torch.Tensor, mean: torch.Tensor,
 
 
 def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int = 20,
-                        iterations: int = 50, start=None, offset: bool = False) -> Reconstruction:
+                        iterations: int = 50, start=None, offset: bool = False, sequence_noise: bool = False,
+                        noise_refits: int = 1) -> Reconstruction:
     """Fill the missing (NaN) entries of ``observed (T, D)`` with ``model`` (module docstring).
 
     Args:
@@ -145,10 +171,14 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
         rounds, iterations: L-BFGS rounds and iterations per round.
         start: initial latents ``(T, q)``; default each frame's best training latent (module docstring).
         offset: add the sequence's offset (:func:`sequence_offset`) to the filled entries.
+        sequence_noise: add the sequence's own noise (:func:`excess_noise`) to the predictive
+            variance, estimated at the start and after each of ``noise_refits`` further fits.
     Raises:
-        ValueError: wrong shape, no observed entry at all, or a frame with nothing observed
-            and ``dynamics=False``.
+        ValueError: wrong shape, no observed entry at all, a frame with nothing observed
+            and ``dynamics=False``, or ``noise_refits`` not a whole number >= 0.
     """
+    if isinstance(noise_refits, bool) or int(noise_refits) != noise_refits or noise_refits < 0:
+        raise ValueError(f"noise_refits must be a whole number >= 0, got {noise_refits!r}")
     dtype, device = model.X.dtype, model.X.device
     observed, seen = checked_observations(observed, model.data_dim, dtype, device,
                                           alone=None if dynamics else "dynamics=False")
@@ -165,12 +195,16 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
             raise ValueError(f"start must be finite latents (T, q) = {(observed.shape[0], model.latent_dim)}, "
                              f"got shape {tuple(latents.shape)}")
     latents = latents.requires_grad_(True)
-    optimizer = torch.optim.LBFGS([latents], max_iter=iterations, line_search_fn="strong_wolfe")
+    extra = torch.zeros(model.data_dim, dtype=dtype, device=device)  # (D,) the sequence's own noise
+
+    def own_noise() -> torch.Tensor:
+        with torch.no_grad():
+            return excess_noise(target, seen, *observe(latents.detach()))
 
     def objective() -> torch.Tensor:
         mean, variance = observe.gp(latents, differentiable=True)
         mean = mean + observe.mean
-        variance = variance.unsqueeze(-1) / observe.w_sq
+        variance = variance.unsqueeze(-1) / observe.w_sq + extra
         value = 0.5 * (((target - mean) ** 2 / variance + torch.log(variance)) * weight).sum()
         if dynamics and latents.shape[0] > spec.order:
             before = latents[:-2] if spec.order == 2 else None
@@ -187,13 +221,17 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
         value.backward()
         return value
 
-    for _ in range(rounds):
-        previous_value = float(objective().detach())
-        optimizer.step(closure)
-        current = float(objective().detach())
-        if not math.isfinite(current) or abs(previous_value - current) <= 1e-9 * (1 + abs(current)):
-            break
+    for _ in range(1 + int(noise_refits) if sequence_noise else 1):
+        if sequence_noise:
+            extra = own_noise()
+        optimizer = torch.optim.LBFGS([latents], max_iter=iterations, line_search_fn="strong_wolfe")
+        for _ in range(rounds):
+            previous_value = float(objective().detach())
+            optimizer.step(closure)
+            current = float(objective().detach())
+            if not math.isfinite(current) or abs(previous_value - current) <= 1e-9 * (1 + abs(current)):
+                break
     final = latents.detach()
     mean, variance = observe(final)
     filled, shift = fill_missing(observed, seen, mean, offset)
-    return Reconstruction(final, mean, variance, filled, float(objective().detach()), shift)
+    return Reconstruction(final, mean, variance, filled, float(objective().detach()), shift, extra)

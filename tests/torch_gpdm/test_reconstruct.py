@@ -6,6 +6,7 @@ the training mean of each hidden column, and the nearest training frame over the
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 
@@ -140,3 +141,48 @@ def test_nearest_rows_with_channel_weights_across_blocks(monkeypatch):
     monkeypatch.setattr(module, "SEARCH_BLOCK", 3 * references.size)  # blocks of 3 queries, the last of 2
     found = module.nearest_rows(torch.as_tensor(queries), torch.as_tensor(references), torch.as_tensor(weight))
     np.testing.assert_array_equal(found.numpy(), expected)
+
+
+def test_the_excess_noise_is_the_variance_the_entries_show_beyond_the_models():
+    """Entries drawn about a known mean with the model's variance plus a known extra one per channel
+    (none, 0.09, 1.0): the estimate finds the extra variance; a channel never seen gets none."""
+    from torch_gpdm.reconstruct import excess_noise
+
+    generator = torch.Generator().manual_seed(3)
+    mean = torch.randn(20000, 4, generator=generator, dtype=torch.float64)
+    variance = 0.05 + 0.1 * torch.rand(20000, 4, generator=generator, dtype=torch.float64)
+    extra = torch.tensor([0.0, 0.09, 1.0, 0.5], dtype=torch.float64)
+    observed = mean + (variance + extra).sqrt() * torch.randn(20000, 4, generator=generator, dtype=torch.float64)
+    seen = torch.ones_like(observed, dtype=torch.bool)
+    seen[:, 3] = False
+    found = excess_noise(observed, seen, mean, variance)
+    # one standard error of a mean of 20,000 squares is about 1 % of (v + s^2) * sqrt(2)
+    assert float(found[0]) < 0.005
+    np.testing.assert_allclose(found[1:3].numpy(), extra[1:3].numpy(), rtol=0.05)
+    assert float(found[3]) == 0.0
+
+
+def test_a_sequence_off_the_manifold_is_placed_on_it_with_its_own_noise(setting):
+    """A model whose noise precision is on its bound (1e6) and a new sequence shifted off its
+    manifold in three channels (the shift is ours): fitted with the training noise, the frames'
+    latents run to where the predictive variance is large, and the map there misses even the
+    unshifted channels; with the sequence's own noise it reproduces them to the data's noise
+    (0.01), and the noise found is about each channel's squared shift."""
+    from torch_gpdm.constraints import LOG_UPPER
+
+    model, _, new = setting
+    model = copy.deepcopy(model)
+    with torch.no_grad():
+        model.obs_kernel.log_params[-1] = LOG_UPPER
+    shift = np.array([0.0, 0.3, 0.0, 0.0, -0.25, 0.1])
+    unshifted = [0, 2, 3]
+    plain = reconstruct_missing(model, new + shift, dynamics=False)
+    own = reconstruct_missing(model, new + shift, dynamics=False, sequence_noise=True)
+    plain_error = np.abs(plain.mean.numpy()[:, unshifted] - new[:, unshifted]).max(1)
+    own_error = np.abs(own.mean.numpy()[:, unshifted] - new[:, unshifted]).max(1)
+    assert np.median(plain_error) > 0.2
+    assert own_error.max() < 0.06
+    np.testing.assert_allclose(own.noise.numpy()[[1, 4]], shift[[1, 4]] ** 2, rtol=0.35)
+    assert torch.count_nonzero(plain.noise) == 0
+    with pytest.raises(ValueError, match="noise_refits"):
+        reconstruct_missing(model, new, sequence_noise=True, noise_refits=-1)

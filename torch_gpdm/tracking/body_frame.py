@@ -259,14 +259,17 @@ class BodyFramePrior(BodyFramePredictor):
         spread = model.Y.std(0) if model.Y.shape[0] > 1 else torch.zeros_like(model.mean)
         self.informative = spread > 1e-9 * float(spread.max().clamp(min=1e-300))
 
-    def latents(self, data: torch.Tensor) -> torch.Tensor:
+    def latents(self, data: torch.Tensor, *, sequence_noise: bool = False) -> torch.Tensor:
         """Each frame's latent ``(T, q)`` fitted to its visible body-frame data ``(T, D)`` on its
-        own (frames with none seen stay NaN; channels constant in training are not used)."""
+        own (frames with none seen stay NaN; channels constant in training are not used).
+        ``sequence_noise``: with the frames' own noise about the model, estimated over all of them
+        (:func:`~torch_gpdm.reconstruct.excess_noise`; for a whole recording, not a few frames)."""
         data = self._placing(data)
         out = torch.full((data.shape[0], self.model.latent_dim), torch.nan, dtype=data.dtype, device=data.device)
         rows = torch.isfinite(data).any(1).nonzero().flatten()
         if len(rows):
-            out[rows] = reconstruct_missing(self.model, data[rows], dynamics=False).latents
+            out[rows] = reconstruct_missing(self.model, data[rows], dynamics=False,
+                                            sequence_noise=sequence_noise).latents
         return out
 
     def _placing(self, data: torch.Tensor) -> torch.Tensor:
@@ -300,7 +303,10 @@ class BodyFramePrior(BodyFramePredictor):
         markers it does not model, and frames without a body frame, stay as they are).
 
         Each frame's latent is fitted to what that frame shows (its other limb markers and the
-        frame's motion), and the GPDM's map gives the hidden markers there; the model's coordinates
+        frame's motion), with the recording's own noise about the model added to the training
+        noise (:func:`~torch_gpdm.reconstruct.excess_noise`: a prior whose noise is on its bound
+        would otherwise place a flight that sits off the training loop far off the manifold), and
+        the GPDM's map gives the hidden markers there; the model's coordinates
         are then shifted by the recording's own offset from the model, which carries the flight's
         own marker placement into the gap: its residual on the frames that see the marker, averaged
         over the ``offset_frames`` frames either side (the offset changes slowly, one frame's
@@ -333,7 +339,7 @@ class BodyFramePrior(BodyFramePredictor):
             return out
         if isinstance(offset_frames, bool) or int(offset_frames) != offset_frames or offset_frames < 0:
             raise ValueError(f"offset_frames must be a whole number of frames >= 0, got {offset_frames!r}")
-        mean = self.observe(self.latents(data[rows]), with_variance=False)[0][:, :count]
+        mean = self.observe(self.latents(data[rows], sequence_noise=True), with_variance=False)[0][:, :count]
         coordinates = data[rows, :count]
         residual = _interpolate_over_gaps(_local_mean(coordinates - mean, int(offset_frames)), rows)
         filled = torch.where(torch.isfinite(coordinates), coordinates, mean + residual)
