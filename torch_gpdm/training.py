@@ -12,7 +12,8 @@ the closed form each round: on the reference walk it reaches the original's obje
 original's latent scale in 21-25 rounds instead of 41; not better on every data set, see the README).
 
 Both stop after ``rounds`` rounds or when a round improves the objective by less than
-``tol * (1 + |objective|)``. The optimiser is :class:`torch_gpdm.lbfgs.LBFGS` (not
+``tol * (1 + |objective|)``. A log-hyperparameter on an edge of its box whose gradient points out of
+the box is held there (:func:`hold_at_box`), so that the fit goes on along the others. The optimiser is :class:`torch_gpdm.lbfgs.LBFGS` (not
 ``torch.optim.LBFGS``, whose first use imports ``torch._dynamo``: 1.2 s); an exact model on one
 process is evaluated by the hand-written gradient of :mod:`torch_gpdm.objective`, other models by
 autograd.
@@ -30,6 +31,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import torch
 from tqdm.auto import tqdm
 
+from .constraints import LOG_LOWER, LOG_UPPER
 from .distributed import sync_gradients
 from .dynamics import resolve_balance
 from .errors import GPDMNumericalError
@@ -142,6 +144,7 @@ class _Objective:
         # the same values, without autograd's per-operation cost that dominates small fits.
         names = {id(p): name for name, p in model.named_parameters()}
         self.by_hand = [names[id(p)] for p in params] if supports_hand_gradients(model) else None
+        self.boxed = [p for p in params if names[id(p)].endswith("kernel.log_params")]
         self.cache = EvaluationCache()
 
     def _evaluate(self) -> float:
@@ -168,6 +171,9 @@ class _Objective:
             # operation per gradient instead of five.
             if math.isfinite(value) and all(p.grad is None or math.isfinite(float(p.grad.sum())) for p in self.params):
                 self.best = min(self.best, value)
+                for p in self.boxed:
+                    if p.grad is not None:
+                        p.grad = hold_at_box(p.detach(), p.grad)
                 return value
         except GPDMNumericalError:
             pass
@@ -176,6 +182,23 @@ class _Objective:
             p.grad = torch.zeros_like(p)
         anchor = self.best if math.isfinite(self.best) else 0.0
         return anchor + 1e4 * (1.0 + abs(anchor))
+
+
+def hold_at_box(log_values: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """``grad`` with the entries zeroed whose ``log_values`` sit on an edge of the box
+    ``[ln 1e-6, ln 1e6]`` and whose descent direction ``-grad`` points out of it (active bounds).
+
+    Outside the box the boxed objective is flat, so a step along such an entry changes nothing:
+    L-BFGS would spend its line search on it, find no decrease and end the round, a stall that
+    looks like convergence (a 300-frame synthetic flight "converged" in round 12 at 991.6 with
+    gradient entries of 700, its dynamics noise precision on the upper edge; with the entry held,
+    its 6 fit paths end at -64 to -74).
+    """
+    held = [(v >= LOG_UPPER and g < 0) or (v <= LOG_LOWER and g > 0) for v, g in zip(log_values.tolist(),
+                                                                                    grad.tolist())]
+    if not any(held):
+        return grad  # the usual case: no copy
+    return grad.masked_fill(torch.tensor(held, device=grad.device), 0.0)
 
 
 def _lbfgs(params, iterations: int) -> LBFGS:

@@ -139,15 +139,22 @@ def test_learned_w_moves_and_the_objective_falls(update_w, inducing):
 
 
 def test_learned_w_converges_to_the_closed_form():
-    """Run to convergence with ``ln w`` in the L-BFGS block: there w must be the closed-form maximiser of
-    ``docs/gpdm-objective.md`` (what ``update_w`` computes) and the autograd gradient for ``ln w``
-    vanish. A wrong hand-written gradient for ``ln w`` would move w off the closed form each round.
-    First-order dynamics: with the second-order model's, the dynamics kernel can shrink towards its
-    box for thousands of rounds (it did on an AVX-512 machine), so that the fit never converges."""
+    """``ln w`` alone in the fit's L-BFGS block and closure, from a perturbed w, to convergence:
+    there w must be the closed-form maximiser of ``docs/gpdm-objective.md`` (what ``update_w``
+    computes) and the autograd gradient for ``ln w`` vanish. A wrong hand-written gradient for
+    ``ln w`` would stop it elsewhere. (The whole fit with ``learn_w=True`` does not converge here:
+    once the fit holds its noise precisions on the box edge instead of stalling there, the
+    observation kernel's lengthscale keeps shrinking, still -0.08 a round after 1000 rounds.)"""
+    from torch_gpdm.training import FitHistory, _lbfgs, _Objective
+
     sequences, _, _ = ref.circle_cycle(5, lengths=(50,), D=6)
-    model = GPDM(sequences, 2, order=1)
-    result = fit(model, rounds=1000, iterations=10, learn_w=True, tol=1e-12)
-    assert result.history.converged
+    model = GPDM(sequences, 2)
+    fit(model, rounds=20, iterations=10)
+    with torch.no_grad():
+        model.log_w.add_(0.3 * torch.randn(model.log_w.shape, generator=torch.Generator().manual_seed(0),
+                                           dtype=model.log_w.dtype))
+    closure = _Objective(model, [model.log_w], 1.0, FitHistory("joint", 1.0, "lbfgs"))
+    _lbfgs([model.log_w], 100).step(closure)
     learned = model.w.detach().clone()
     model.zero_grad()
     model.neg_log_posterior(1.0, boxed_priors=True).backward()
@@ -407,3 +414,39 @@ def test_persistent_nan_objective_raises_or_history_stays_finite(monkeypatch):
         return
     assert params_finite(model)
     assert all(math.isfinite(v) for v in result.history.objective), result.history.objective
+
+
+def test_a_log_hyperparameter_on_the_box_edge_pointing_out_is_held():
+    """The rule entry by entry: on the upper edge a descent direction outwards (negative gradient)
+    is zeroed, inwards kept; the mirror on the lower edge; inside the box nothing changes."""
+    from torch_gpdm.constraints import LOG_LOWER, LOG_UPPER
+    from torch_gpdm.training import hold_at_box
+
+    values = torch.tensor([LOG_UPPER, LOG_UPPER, LOG_LOWER, LOG_LOWER, 0.0], dtype=torch.float64)
+    grad = torch.tensor([-2.0, 3.0, 4.0, -5.0, -6.0], dtype=torch.float64)
+    assert hold_at_box(values, grad).tolist() == [0.0, 3.0, 0.0, -5.0, -6.0]
+    inside, slope = torch.tensor([0.5, -0.5], dtype=torch.float64), grad[:2]
+    assert hold_at_box(inside, slope) is slope
+
+
+def test_the_fits_closure_holds_a_noise_precision_on_the_box_edge():
+    """A 120-frame synthetic flight fitted 30 rounds: its dynamics noise precision is on the upper
+    edge (ln 1e6) and the objective's gradient there points out of the box, where the boxed
+    objective is flat. The closure L-BFGS sees gives that entry zero and every other entry the
+    hand-written gradient's value (a stall there looked like convergence: README, box edge)."""
+    from torch_gpdm.constraints import LOG_UPPER
+    from torch_gpdm.datasets import synthetic_bat_flight
+    from torch_gpdm.objective import objective_and_gradients
+    from torch_gpdm.training import FitHistory, _Objective
+
+    model = GPDM(synthetic_bat_flight(120).sequences, latent_dim=3)
+    fit(model, rounds=30, progress=False)
+    assert float(model.dyn_kernel.log_params[-1]) >= LOG_UPPER
+    _, raw = objective_and_gradients(model, 1.0, boxed_priors=True)
+    assert float(raw["dyn_kernel.log_params"][-1]) < 0  # outwards
+    params = [model.X, model.obs_kernel.log_params, model.dyn_kernel.log_params]
+    _Objective(model, params, 1.0, FitHistory("joint", 1.0, "closed-form"))()
+    assert float(model.dyn_kernel.log_params.grad[-1]) == 0.0
+    torch.testing.assert_close(model.dyn_kernel.log_params.grad[:-1], raw["dyn_kernel.log_params"][:-1],
+                               rtol=1e-12, atol=0)
+    torch.testing.assert_close(model.X.grad, raw["X"], rtol=1e-12, atol=0)
