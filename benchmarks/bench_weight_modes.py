@@ -37,11 +37,10 @@ from torch_gpdm.gauge import latent_rms, objective_at_rms
 from torch_gpdm.training import WEIGHT_MODES, fit, weight_options
 
 from _common import SHARED_DATA, emit, require
+from bench_scaling import CYNOPTERUS_MARKERS, CYNOPTERUS_ORIGIN
 
 NAME = "weight_modes"
 DATA_SETS = ("walk", "walk-q2", "walk-bgpdm", "synthetic", "cynopterus01")
-#: the markers every Cynopterus trial has on the arm chain and the back, and the sternum they are taken from
-CYNOPTERUS_MARKERS, CYNOPTERUS_ORIGIN = ["shdR", "elbR", "wstR", "t5R", "lmb"], "str"
 
 
 def model_for(name: str) -> tuple[GPDM, dict]:
