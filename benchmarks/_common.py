@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import platform
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -36,3 +37,19 @@ def require(path: Path) -> Path:
     if not path.exists():
         sys.exit(f"benchmark data missing: {path} (needs ../shared/data beside the checkout)")
     return path
+
+
+def spread(values: list) -> dict:
+    """Median, min and max of the values that are not None, and how many there are."""
+    found = [v for v in values if v is not None]
+    if not found:
+        return {"count": 0}
+    return {"count": len(found), "median": statistics.median(found), "min": min(found), "max": max(found)}
+
+
+@torch.no_grad()
+def perturb_latents(model, seed: int, scale: float) -> None:
+    """Multiply each of ``model.X``'s coordinates by ``1 + scale * N(0, 1)`` (seeded): another start
+    for a fit whose path is chaotic at round-off."""
+    generator = torch.Generator().manual_seed(seed)
+    model.X.mul_(1.0 + scale * torch.randn(model.X.shape, generator=generator, dtype=model.X.dtype))

@@ -20,18 +20,16 @@ many rounds and seconds, and where they end.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 import warnings
 
 import numpy as np
-import torch
 
 from torch_gpdm import GPDM
 from torch_gpdm.gauge import latent_rms, objective_at_rms
 from torch_gpdm.training import WEIGHT_MODES, fit, weight_options
 
-from _common import SHARED_DATA, emit, require
+from _common import SHARED_DATA, emit, perturb_latents, require, spread
 
 ORIGINAL_OBJECTIVE = -3549.27
 
@@ -42,10 +40,7 @@ def fit_once(data, args, perturbation_seed: int | None) -> dict:
         warnings.simplefilter("ignore", UserWarning)  # the reference Y has 4 constant columns
         model = GPDM(data["Y"], 3, center=False)
     if perturbation_seed is not None:
-        generator = torch.Generator().manual_seed(perturbation_seed)
-        with torch.no_grad():
-            model.X.mul_(1.0 + args.perturb_scale * torch.randn(model.X.shape, generator=generator,
-                                                                dtype=model.X.dtype))
+        perturb_latents(model, perturbation_seed, args.perturb_scale)
     original_rms = float(np.sqrt((data["X"] ** 2).mean()))  # the original's fitted latents
     start = time.perf_counter()
     paused = 0.0
@@ -81,14 +76,6 @@ def fit_once(data, args, perturbation_seed: int | None) -> dict:
     )
 
 
-def _spread(values: list) -> dict:
-    """Median, min and max of the values that are not None, and how many there are."""
-    found = [v for v in values if v is not None]
-    if not found:
-        return {"count": 0}
-    return {"count": len(found), "median": statistics.median(found), "min": min(found), "max": max(found)}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--rounds", type=int, default=100)
@@ -112,7 +99,7 @@ def main() -> None:
     if args.perturb:
         emit("fit_reference_walk_paths", schedule=args.schedule, weights=args.weights, paths=len(runs),
              perturb_scale=args.perturb_scale,
-             **{key: _spread([run[key] for run in runs]) for key in (
+             **{key: spread([run[key] for run in runs]) for key in (
                  "rounds_to_target", "seconds_to_target", "rounds_to_target_at_original_scale",
                  "seconds_to_target_at_original_scale", "final_objective", "final_objective_at_original_scale")})
 

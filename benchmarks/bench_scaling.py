@@ -64,14 +64,21 @@ def real_sequences(name: str) -> list[np.ndarray]:
         mean, sd = bench.mean, bench.sd
         return [(s - mean) / sd for s in bench.train]
     folder = require(SHARED_DATA / "bat_brown_aeml_kinematics")
-    sequences = []
-    for path in sorted(folder.glob("BatData_Riskin_Cynopterus_*.csv")):
-        motion = load_bat_csv(path, markers=CYNOPTERUS_MARKERS + [CYNOPTERUS_ORIGIN], gaps="interpolate")
-        for run in motion.sequences:
-            xyz = run.reshape(len(run), -1, 3)
-            sequences.append((xyz[:, :-1] - xyz[:, -1:]).reshape(len(run), -1))
+    sequences = [run for path in sorted(folder.glob("BatData_Riskin_Cynopterus_*.csv"))
+                 for run in sternum_relative_runs(path)]
     scale = np.vstack(sequences).std()
     return [s / scale for s in sequences]
+
+
+def sternum_relative_runs(path) -> list[np.ndarray]:
+    """One Cynopterus trial's ``CYNOPTERUS_MARKERS`` relative to the sternum, ``(T_i, 15)`` per run
+    (gaps of up to 10 frames interpolated; the file's units)."""
+    motion = load_bat_csv(path, markers=CYNOPTERUS_MARKERS + [CYNOPTERUS_ORIGIN], gaps="interpolate")
+    runs = []
+    for run in motion.sequences:
+        xyz = np.asarray(run).reshape(len(run), -1, 3)
+        runs.append((xyz[:, :-1] - xyz[:, -1:]).reshape(len(run), -1))
+    return runs
 
 
 def data_for(args) -> tuple[str, list[np.ndarray]]:

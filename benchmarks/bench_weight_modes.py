@@ -24,20 +24,18 @@ Data sets (``--data``):
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 import warnings
 
 import numpy as np
-import torch
 
 from torch_gpdm import GPDM
-from torch_gpdm.datasets import load_bat_csv, synthetic_bat_flight
+from torch_gpdm.datasets import synthetic_bat_flight
 from torch_gpdm.gauge import latent_rms, objective_at_rms
 from torch_gpdm.training import WEIGHT_MODES, fit, weight_options
 
-from _common import SHARED_DATA, emit, require
-from bench_scaling import CYNOPTERUS_MARKERS, CYNOPTERUS_ORIGIN
+from _common import SHARED_DATA, emit, perturb_latents, require, spread
+from bench_scaling import sternum_relative_runs
 
 NAME = "weight_modes"
 DATA_SETS = ("walk", "walk-q2", "walk-bgpdm", "synthetic", "cynopterus01")
@@ -54,11 +52,7 @@ def model_for(name: str) -> tuple[GPDM, dict]:
     if name == "synthetic":
         return GPDM(synthetic_bat_flight(300).sequences, latent_dim=3), {}
     path = require(SHARED_DATA / "bat_brown_aeml_kinematics" / "BatData_Riskin_Cynopterus_01.csv")
-    motion = load_bat_csv(path, markers=CYNOPTERUS_MARKERS + [CYNOPTERUS_ORIGIN], gaps="interpolate")
-    sequences = []
-    for run in motion.sequences:
-        xyz = np.asarray(run).reshape(len(run), -1, 3)
-        sequences.append((xyz[:, :-1] - xyz[:, -1:]).reshape(len(run), -1))
+    sequences = sternum_relative_runs(path)
     scale = np.vstack(sequences).std()
     return GPDM([s / scale for s in sequences], latent_dim=3), {}
 
@@ -68,9 +62,7 @@ def fit_path(name: str, mode: str, seed: int | None, rounds: int) -> dict:
     or a copy perturbed by a relative 1e-13 (seeded)."""
     model, options = model_for(name)
     if seed is not None:
-        generator = torch.Generator().manual_seed(seed)
-        with torch.no_grad():
-            model.X.mul_(1.0 + 1e-13 * torch.randn(model.X.shape, generator=generator, dtype=model.X.dtype))
+        perturb_latents(model, seed, 1e-13)
     start_rms = latent_rms(model)
     start = time.perf_counter()
     _, history = fit(model, rounds=rounds, **options, **weight_options(mode))
@@ -82,14 +74,6 @@ def fit_path(name: str, mode: str, seed: int | None, rounds: int) -> dict:
     return dict(seed=seed, final_objective=history.final_objective, final_objective_at_start_scale=at_start_scale,
                 start_latent_rms=start_rms, final_latent_rms=latent_rms(model), rounds=history.rounds,
                 seconds=seconds)
-
-
-def _spread(values: list[float | None]) -> dict:
-    """Median, min and max of the values that are not None, and how many there are."""
-    found = [v for v in values if v is not None]
-    if not found:
-        return {"count": 0}
-    return {"count": len(found), "median": statistics.median(found), "min": min(found), "max": max(found)}
 
 
 def main() -> None:
@@ -109,7 +93,7 @@ def main() -> None:
                 runs.append(fit_path(name, mode, seed, args.rounds))
                 emit(NAME, data=name, weights=mode, **runs[-1])
             emit(NAME, summary="paths", data=name, weights=mode, paths=len(runs),
-                 **{key: _spread([run[key] for run in runs])
+                 **{key: spread([run[key] for run in runs])
                     for key in ("final_objective", "final_objective_at_start_scale", "rounds", "seconds")})
 
 
