@@ -221,7 +221,7 @@ def reconstruct_missing(model, observed, *, dynamics: bool = True, rounds: int =
         value.backward()
         return value
 
-    for _ in range(1 + int(noise_refits) if sequence_noise else 1):
+    for _fit in range(1 + int(noise_refits) if sequence_noise else 1):
         if sequence_noise:
             extra = own_noise()
         optimizer = torch.optim.LBFGS([latents], max_iter=iterations, line_search_fn="strong_wolfe")

@@ -13,8 +13,9 @@ original's latent scale in 21-25 rounds instead of 41; not better on every data 
 
 Both stop after ``rounds`` rounds or when a round improves the objective by less than
 ``tol * (1 + |objective|)``. A log-hyperparameter on an edge of its box whose gradient points out of
-the box is held there (:func:`hold_at_box`), so that the fit goes on along the others. The optimiser is :class:`torch_gpdm.lbfgs.LBFGS` (not
-``torch.optim.LBFGS``, whose first use imports ``torch._dynamo``: 1.2 s); an exact model on one
+the box is held there (:func:`hold_at_box`), so that the fit goes on along the others. The optimiser
+is :class:`torch_gpdm.lbfgs.LBFGS` (not ``torch.optim.LBFGS``, whose first use imports
+``torch._dynamo``: 1.2 s); an exact model on one
 process is evaluated by the hand-written gradient of :mod:`torch_gpdm.objective`, other models by
 autograd.
 """

@@ -91,10 +91,10 @@ def test_a_lost_torso_is_found_again_by_the_search(prior):
 def test_constant_velocity_history_labelling_is_beaten_where_markers_cross(prior):
     """The independent yardstick: a history labeller that predicts each marker at constant velocity
     (the same gate and Hungarian assignment, given the first two frames' true labels) at 6 frames a
-    wingbeat, where the tips' paths curve and cross between frames. It labels none right; the prior
-    0.90 over four fit paths of its own (the fixture's and three started 1e-13 off it) but 0.82 on
-    the fixture's since its fit holds noise precisions on the box edge (three frames a wingbeat
-    lose markers there and are searched again), so the bar is 0.75."""
+    wingbeat, where the tips' paths curve and cross between frames. It labels none right. The prior
+    labels 0.90 on three fit paths started 1e-13 off the fixture's, and 0.82 on the fixture's own
+    since its fit holds noise precisions on the box edge (three frames a wingbeat lose markers there
+    and are searched again), so the bar is 0.75."""
     from scipy.optimize import linear_sum_assignment
 
     markers = _flight(48, 0.5, 2.0)[::2]  # 6 frames a beat: large motions between frames
