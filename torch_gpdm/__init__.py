@@ -19,7 +19,7 @@ from .predict import MotionPrior, ObservationMap, mean_trajectory, project, simu
 from .reconstruct import Reconstruction, reconstruct_missing
 from .sampling import TrajectoryTarget, sample_trajectories
 from .training import FitHistory, FitResult, fit
-from .validation import EarlyStopping, ReconstructionError
+from .validation import EarlyStopping, ReconstructionError, RolloutError
 from .variational import VGPDS
 
 __version__ = "0.1.0"
@@ -41,6 +41,7 @@ __all__ = [
     "RBFKernel",
     "Reconstruction",
     "ReconstructionError",
+    "RolloutError",
     "TrajectoryTarget",
     "VGPDS",
     "__version__",

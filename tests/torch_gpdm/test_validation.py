@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from torch_gpdm import GPDM, EarlyStopping, ReconstructionError
+from torch_gpdm import GPDM, EarlyStopping, ReconstructionError, RolloutError, validation
 from torch_gpdm.datasets import synthetic_bat_flight
 from torch_gpdm.reconstruct import reconstruct_missing
-from torch_gpdm.validation import alternate_channels_check, hide_channels, split_tails
+from torch_gpdm.validation import alternate_channels_check, distance_to_polyline, hide_channels, split_tails
 
 
 def _model() -> GPDM:
@@ -160,3 +160,102 @@ def test_alternate_channels_check_hides_every_other_channel_over_each_second_hal
     expected = np.zeros((10, 4), dtype=bool)
     expected[5:, [1, 3]] = True
     np.testing.assert_array_equal(hidden, expected)
+
+
+def test_distance_to_polyline_is_the_distance_to_the_nearest_segment():
+    line = torch.tensor([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
+    points = torch.tensor([[1.0, 1.0], [3.0, 3.0], [-1.0, 0.0], [2.0, 1.0], [1.0, -0.5], [3.0, 1.0]])
+    # by hand: to (1, 0) and (2, 1); to the end (2, 2); to the start; on the second segment; below the
+    # first; beside the second
+    expected = torch.tensor([1.0, math.sqrt(2.0), 1.0, 0.0, 0.5, 1.0])
+    torch.testing.assert_close(distance_to_polyline(points, line), expected)
+    repeated = torch.tensor([[0.0, 0.0], [0.0, 0.0], [2.0, 0.0]])  # a repeated frame is a point, not a NaN
+    torch.testing.assert_close(distance_to_polyline(points[:1], repeated), torch.tensor([1.0]))
+    with pytest.raises(ValueError, match="a line"):
+        distance_to_polyline(points, line[:1])
+
+
+def test_distance_to_polyline_in_blocks_is_the_same(monkeypatch):
+    generator = torch.Generator().manual_seed(0)
+    points, line = torch.randn(50, 3, generator=generator), torch.randn(20, 3, generator=generator)
+    whole = distance_to_polyline(points, line)
+    monkeypatch.setattr(validation, "_POLYLINE_BLOCK", 19 * 3 * 4)  # blocks of 4 points
+    torch.testing.assert_close(distance_to_polyline(points, line), whole, rtol=0, atol=0)
+
+
+class _Rollout:
+    """Stands in for a GPDM whose mean prediction is a given path (its latents are its observations)."""
+
+    def __init__(self, lengths, path, order=2):
+        self.lengths = torch.tensor(lengths)
+        self.X = torch.arange(float(sum(lengths))).unsqueeze(1).repeat(1, path.shape[1])
+        self.spec = type("Spec", (), {"order": order})()
+        self.data_dim, self.path, self.starts = path.shape[1], path, []
+
+    def mean_trajectory(self, steps, start):
+        self.starts.append(start.clone())
+        return self.path[:steps]
+
+    def project(self, latents, with_variance):
+        return latents, None
+
+
+def test_rollout_error_is_phase_free_and_penalises_leaving_or_stopping():
+    frames = torch.linspace(0.0, 1.0, 11, dtype=torch.float64)
+    piece = torch.stack([frames, torch.zeros(11, dtype=torch.float64)], 1)  # a straight stroke along x, in 2 channels
+
+    def score(path):
+        return RolloutError([piece], [0], horizon=1.0)(_Rollout([20], path))
+
+    assert score(piece) == 0.0
+    assert score(piece.flip(0)) == pytest.approx(0.0, abs=1e-12)  # the same path the other way
+    # 0.3 beside the stroke: every frame 0.3 from the other path, both ways; per channel / sqrt(2)
+    beside = piece + torch.tensor([0.0, 0.3], dtype=torch.float64)
+    assert score(beside) == pytest.approx(0.3 / math.sqrt(2.0), rel=1e-12)
+    # stopped at the stroke's start: on the path (0), but the stroke's frames are mean(x) = 0.5 from it
+    assert score(torch.zeros(11, 2, dtype=torch.float64)) == pytest.approx(0.5 * 0.5 / math.sqrt(2.0), rel=1e-12)
+
+
+def test_rollout_error_starts_from_the_end_of_the_sequence_each_piece_continues():
+    path = torch.zeros(30, 1)
+    model = _Rollout([5, 7, 4], path)
+    check = RolloutError([torch.zeros(6, 1), torch.ones(4, 1)], [1, 2], horizon=2.5)
+    check.check(model)
+    # weighted by frames: the 6 zeros lie on the path (0); the 4 ones are 1 from it, and it from them
+    assert check(model) == pytest.approx((6 * 0.0 + 4 * 1.0) / 10, rel=1e-12)
+    torch.testing.assert_close(model.starts[0], model.X[10:12])  # the last two states of sequence 1
+    torch.testing.assert_close(model.starts[1], model.X[14:16])  # and of sequence 2
+    with pytest.raises(ValueError, match="continues sequence 3"):
+        RolloutError([torch.zeros(6, 1)], [3]).check(model)
+    with pytest.raises(ValueError, match="D=1"):
+        RolloutError([torch.zeros(6, 2)], [0]).check(model)
+    with pytest.raises(ValueError, match="NaN"):
+        RolloutError([torch.full((6, 1), math.nan)], [0])
+    with pytest.raises(ValueError, match="one fitted sequence index per held-out piece"):
+        RolloutError([torch.zeros(6, 1)], [0, 1])
+    with pytest.raises(ValueError, match="horizon"):
+        RolloutError([torch.zeros(6, 1)], [0], horizon=0.5)
+
+
+def test_split_tails_with_index_names_the_sequence_each_piece_continues():
+    sequences = [np.zeros((50, 2)), np.zeros((6, 2)), np.zeros((20, 2))]
+    fitted, held_out, owners = split_tails(sequences, 0.2, with_index=True)
+    assert owners == [0, 2] and [len(p) for p in held_out] == [10, 4]
+
+
+def test_a_fit_stops_on_its_rollout_and_a_diverging_rollout_never_wins():
+    """On a real fit: the rollout check scores the model's continuation of its own flight far better
+    than a motion of twice the amplitude, and ``EarlyStopping`` runs it inside ``fit``."""
+    data = synthetic_bat_flight(160, seed=3)
+    fitted, pieces, owners = split_tails(data.sequences, 0.25, with_index=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        model = GPDM(fitted, 2)
+        stopper = EarlyStopping(RolloutError(pieces, owners), every=5, patience=1)
+        history = model.fit(rounds=15, early_stopping=stopper).history
+    assert history.best_round in (5, 10, 15) and len(history.validation) >= 2
+    mean = torch.as_tensor(pieces[0]).mean(0)
+    doubled = mean + 2.0 * (torch.as_tensor(pieces[0]) - mean)
+    own, wrong = RolloutError(pieces, owners)(model), RolloutError([doubled], owners)(model)
+    assert own == pytest.approx(dict(history.validation)[history.best_round], rel=1e-9)
+    assert 3.0 * own < wrong
