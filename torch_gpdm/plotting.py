@@ -26,10 +26,12 @@ from matplotlib.figure import Figure
 from .files import atomic_write
 
 TRAINING_COLOR, MEAN_COLOR, SAMPLE_COLOR, DATA_COLOR = "tab:blue", "tab:red", "tab:green", "black"
+HELD_OUT_COLOR = "tab:gray"
 #: the most pair panels drawn for q >= 4
 MAX_PAIR_PANELS = 6
 LATENT_LEGEND = ("training latents", "mean prediction", "samples")
-JOINT_LEGEND = ("data", "reconstruction", "reconstruction ± 2 sd", "extrapolation", "extrapolation ± 2 sd")
+JOINT_LEGEND = ("data", "reconstruction", "reconstruction ± 2 sd", "held-out data", "extrapolation",
+                "extrapolation ± 2 sd")
 #: about this many direction arrows along the training trajectory by default
 N_ARROWS = 30
 
@@ -41,13 +43,13 @@ def _numpy(value) -> np.ndarray:
     return np.asarray(value, dtype=np.float64)
 
 
-def _trajectory(name: str, value, ndim: int, latent_dim: int) -> np.ndarray:
-    """``value`` as a float array with ``ndim`` dimensions and last dimension ``q``."""
+def _trajectory(name: str, value, ndim: int, latent_dim: int, width: str = "q") -> np.ndarray:
+    """``value`` as a float array with ``ndim`` dimensions and last dimension ``latent_dim`` (called ``width``)."""
     array = _numpy(value)
-    expected = "(T, q)" if ndim == 2 else "(S, T, q)"
+    expected = f"(T, {width})" if ndim == 2 else f"(S, T, {width})"
     if array.ndim != ndim or array.shape[-1] != latent_dim or array.shape[-2] == 0:
         raise ValueError(
-            f"{name} must have shape {expected} with q={latent_dim} and T >= 1, got shape {array.shape}"
+            f"{name} must have shape {expected} with {width}={latent_dim} and T >= 1, got shape {array.shape}"
         )
     if not np.isfinite(array).all():
         raise ValueError(f"{name} contains NaN or inf")
@@ -253,7 +255,8 @@ def _resolve_channels(model, channels, max_channels, spread: np.ndarray) -> list
         if isinstance(channel, str):
             if names is None:
                 raise ValueError(
-                    f"channel {channel!r} named but the model has no channel names; give column indices 0..{data_dim - 1}"
+                    f"channel {channel!r} named but the model has no channel names; give column indices "
+                    f"0..{data_dim - 1}"
                 )
             if channel in names:
                 chosen.append(names.index(channel))
@@ -270,7 +273,8 @@ def _resolve_channels(model, channels, max_channels, spread: np.ndarray) -> list
     return chosen
 
 
-def plot_joint_angles(model, *, extrapolated=None, channels=None, max_channels: int = 6, path=None) -> Figure:
+def plot_joint_angles(model, *, extrapolated=None, held_out=None, channels=None, max_channels: int = 6,
+                      path=None) -> Figure:
     """Data, reconstruction and extrapolation per channel over frame index, like Fig. 3 of the
     bat-flight GPDM paper.
 
@@ -280,18 +284,21 @@ def plot_joint_angles(model, *, extrapolated=None, channels=None, max_channels: 
             ``model.project(model.X)`` (blue, with a +-2 sd band), one line per sequence.
         extrapolated: a latent trajectory ``(T, q)`` (e.g. ``model.mean_trajectory(T)``); its
             projection is drawn in red with a +-2 sd band at frames ``N .. N+T-1``, after the data.
+        held_out: the data's true continuation ``(T_h, D)`` in its original units (frames held out
+            of the fit), drawn in grey at frames ``N .. N+T_h-1``, under the extrapolation.
         channels: column names (from ``model.channels``) or indices to draw, all of them, in
             the order given; default the ``max_channels`` highest-variance columns.
         max_channels: how many columns the default choice draws.
         path: if given, also write the figure there (atomically).
 
     Raises:
-        ValueError: ``extrapolated`` of the wrong shape; unknown channel names (the message lists
+        ValueError: ``extrapolated`` or ``held_out`` of the wrong shape; unknown channel names (the message lists
             the available ones) or indices out of range.
     """
     n_frames, q = model.X.shape
     future = None if extrapolated is None else _trajectory("extrapolated", extrapolated, 2, q)
     data = _numpy(model.Y + model.mean)
+    truth = None if held_out is None else _trajectory("held_out", held_out, 2, data.shape[1], "D")
     chosen = _resolve_channels(model, channels, max_channels, data.var(axis=0))
     recon_mean, recon_var = (_numpy(a) for a in model.project(model.X.detach()))
     if future is not None:
@@ -318,6 +325,10 @@ def plot_joint_angles(model, *, extrapolated=None, channels=None, max_channels: 
                       gid="reconstruction", label="reconstruction" if label else "_nolegend_")
             if i > 0:
                 axes.axvline(rows.start - 0.5, color="grey", lw=0.6, ls=":")
+        if truth is not None:
+            axes.plot(np.arange(n_frames, n_frames + truth.shape[0]), truth[:, column], color=HELD_OUT_COLOR,
+                      lw=1.0, gid="held-out", label="held-out data" if first else "_nolegend_")
+            axes.axvline(n_frames - 0.5, color="grey", lw=0.8, ls=":")
         if future is not None:
             sd = np.sqrt(future_var[:, column])
             axes.fill_between(future_frames, future_mean[:, column] - 2 * sd, future_mean[:, column] + 2 * sd,
@@ -336,7 +347,7 @@ def plot_joint_angles(model, *, extrapolated=None, channels=None, max_channels: 
     if n_cols == 2 and len(chosen) % 2:
         panels[-2, -1].xaxis.set_tick_params(labelbottom=True)
         panels[-2, -1].set_xlabel("frame")
-    _legend(figure, panels.flat[0], JOINT_LEGEND, loc="outside lower center", ncols=5)
+    _legend(figure, panels.flat[0], JOINT_LEGEND, loc="outside lower center", ncols=6)
     figure.suptitle("GPDM reconstruction" + (" and extrapolation" if future is not None else ""))
     return finish_figure(figure, path)
 

@@ -170,6 +170,21 @@ def test_joint_angles_draw_data_reconstruction_and_extrapolation(tmp_path):
     assert [c.get_gid() for c in figure.axes[0].collections].count("reconstruction-band") == 1
 
 
+def test_joint_angles_draw_the_held_out_data_after_the_fitted_frames():
+    model, _ = fitted(3)
+    n_frames, dims = model.Y.shape
+    truth = np.arange(7.0 * dims).reshape(7, dims)
+    figure = plot_joint_angles(model, held_out=truth, channels=[0, 4])
+    for axes, column in zip(figure.axes, [0, 4]):
+        (line,) = [a for a in axes.get_lines() if a.get_gid() == "held-out"]
+        np.testing.assert_array_equal(line.get_xdata(), np.arange(n_frames, n_frames + 7))
+        np.testing.assert_array_equal(line.get_ydata(), truth[:, column])
+    labels = [t.get_text() for legend in figure.legends for t in legend.get_texts()]
+    assert "held-out data" in labels
+    with pytest.raises(ValueError, match=r"held_out must have shape \(T, D\) with D=15"):
+        plot_joint_angles(model, held_out=np.zeros((5, 3)))
+
+
 @pytest.mark.parametrize("q", [1, 2, 4])
 def test_joint_angles_for_each_latent_dimension(q):
     model, _ = fitted(q)

@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from torch_gpdm import GPDM
 from torch_gpdm.app.cli.main import main
@@ -79,8 +80,27 @@ def test_fit_stops_early_on_the_held_out_ends_of_its_sequences(tmp_path):
     assert kept == min(v for _, v in fields["validation"])
 
 
+def test_fit_can_stop_on_its_rollout_of_the_held_out_ends(tmp_path):
+    """--check rollout scores the mean prediction from the end of each fitted part against the held-out
+    end: the kept round's check is the reloaded model's RolloutError, computed here again."""
+    from torch_gpdm.validation import RolloutError
+
+    data = tmp_path / "walk.npy"
+    values = _cycle(frames=100)
+    np.save(data, values)
+    out, report = tmp_path / "m.pt", tmp_path / "fit.json"
+    assert main(["fit", str(data), "--latent-dim", "2", "--rounds", "6", "--tol", "0", "--early-stopping", "2", "1",
+                 "--check", "rollout", "--out", str(out), "--report", str(report)]) == 0
+    fields = json.loads(report.read_text())
+    assert fields["frames"] == 80 and fields["held_out_frames"] == 20
+    kept = dict(fields["validation"])[fields["best_round"]]
+    assert RolloutError([values[80:]], [0])(GPDM.load(out)) == pytest.approx(kept, rel=1e-9)
+
+
 @pytest.mark.parametrize("options, message", [
     (["--hold-out", "0.2"], "give --early-stopping"),
+    (["--check", "rollout"], "give --early-stopping"),
+    (["--early-stopping", "2", "1", "--check", "forecast"], "--check"),
     (["--early-stopping", "2", "1", "--hold-out", "0.6"], "at most 0.5"),
     (["--early-stopping", "0", "1"], "--early-stopping"),
 ])
@@ -162,6 +182,28 @@ def test_demo_runs_end_to_end(tmp_path, monkeypatch):
     assert report["final_objective"] < report["initial_objective"]
     model = GPDM.load(out / "model.pt")
     assert model.channels and model.n_frames == report["frames"]
+    assert report["frames"] + report["held_out_frames"] == 240 and report["best_round"] == 3
+
+
+def test_the_demo_extrapolation_continues_the_coasting_wingbeat(tmp_path, monkeypatch):
+    """The demo's figure: its mean prediction, 266 frames past the fitted 320, stays on the coasting
+    wingbeat. The truth is the generator's flight: each predicted frame's distance from the path of its
+    noise-free coasting frames, per channel, must stay within 3 sd of the data's noise (0.5 degrees).
+    A fit of the whole flight run out to 100 rounds fails this (2026-12-24, four fit paths: the largest
+    distance 4.19-4.44 per channel, the median 1.12-1.58); the demo keeps the round whose mean prediction
+    best continues its held-out frames (0.36 and 0.22 that day)."""
+    from torch_gpdm.datasets.synthetic import synthetic_bat_flight
+    from torch_gpdm.validation import distance_to_polyline
+
+    monkeypatch.delenv("CI", raising=False)
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    model = GPDM.load(out / "model.pt")
+    predicted, _ = model.project(model.mean_trajectory(266), with_variance=False)
+    clean = synthetic_bat_flight(n_frames=400, seed=0, noise=0.0).sequences[0]
+    coasting = torch.as_tensor(clean[250:], dtype=torch.float64)
+    distance = distance_to_polyline(predicted.to(torch.float64), coasting) / math.sqrt(coasting.shape[1])
+    assert float(distance.max()) < 1.5
 
 
 def test_console_script_entry_point():

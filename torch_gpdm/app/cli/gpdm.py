@@ -20,7 +20,7 @@ from torch_gpdm.kernels import DYNAMICS_KERNELS
 from torch_gpdm.model import GPDM
 from torch_gpdm.sparse import INDUCING_INITS
 from torch_gpdm.training import SCHEDULES, WEIGHT_MODES, fit, weight_options
-from torch_gpdm.validation import EarlyStopping, alternate_channels_check, split_tails
+from torch_gpdm.validation import EarlyStopping, RolloutError, alternate_channels_check, split_tails
 
 from .arguments import (
     balance,
@@ -64,6 +64,18 @@ def _load_data(args) -> MotionData:  # noqa: F821 - documented type
     if args.every > 1:
         data.sequences = [seq[:: args.every] for seq in data.sequences]
     return data
+
+
+#: what ``fit --check`` scores the held-out pieces with
+HELD_OUT_CHECKS = ("reconstruction", "rollout")
+
+
+def held_out_check(kind: str, pieces, owners):
+    """The early-stopping score ``kind`` (:data:`HELD_OUT_CHECKS`) on held-out ``pieces``, the ends of
+    the fitted sequences ``owners``: hidden channels reconstructed, or the mean prediction rolled on."""
+    if kind == "rollout":
+        return RolloutError(pieces, owners)
+    return alternate_channels_check(pieces)
 
 
 def _fit_model(sequences, channels, args, *, progress: bool, distributed: bool = False, early_stopping=None):
@@ -136,14 +148,17 @@ def cmd_fit(args) -> int:
                          "closed form only")
     if args.hold_out is not None and args.early_stopping is None:
         raise ValueError("--hold-out sets what --early-stopping checks on: give --early-stopping EVERY PATIENCE too")
+    if args.check is not None and args.early_stopping is None:
+        raise ValueError("--check says what --early-stopping scores: give --early-stopping EVERY PATIENCE too")
     if args.early_stopping is not None and world > 1:
         raise ValueError(f"--early-stopping is for fits on one process, not {world}: a rank holds only its shard")
     data = _load_data(args)
     sequences, stopper, held_out = data.sequences, None, 0
     if args.early_stopping is not None:
-        sequences, pieces = split_tails(data.sequences, args.hold_out or DEFAULT_HOLD_OUT)
+        sequences, pieces, owners = split_tails(data.sequences, args.hold_out or DEFAULT_HOLD_OUT, with_index=True)
         every, patience = args.early_stopping
-        stopper = EarlyStopping(alternate_channels_check(pieces), every=every, patience=patience)
+        stopper = EarlyStopping(held_out_check(args.check or "reconstruction", pieces, owners), every=every,
+                                patience=patience)
         held_out = sum(len(piece) for piece in pieces)
     rank, world = init_from_environment(device=args.device)
     try:
@@ -223,6 +238,12 @@ def cmd_demo(args) -> int:
         return _demo(args)
 
 
+#: the demo holds out this fraction of its flight and checks its mean prediction against it every
+#: DEMO_CHECK_EVERY rounds: with its 100 rounds run out, the mean prediction of a fit to the whole
+#: flight leaves the wingbeat after about 60 frames (README, "The demo's extrapolation")
+DEMO_HOLD_OUT, DEMO_CHECK_EVERY = 0.2, 10
+
+
 def _demo(args) -> int:
     from torch_gpdm.datasets.synthetic import synthetic_bat_flight
     from torch_gpdm.plotting import plot_joint_angles, plot_latent_space, plot_loss
@@ -232,26 +253,31 @@ def _demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     data = synthetic_bat_flight(n_frames=240 if quick else 400, seed=args.seed)
     args.rounds = min(args.rounds, 15) if quick else args.rounds
+    fitted, pieces, owners = split_tails(data.sequences, DEMO_HOLD_OUT, with_index=True)
+    stopper = EarlyStopping(RolloutError(pieces, owners), every=min(DEMO_CHECK_EVERY, args.rounds), patience=2)
     start = time.perf_counter()
-    model, history = _fit_model(data.sequences, data.channels, args, progress=args.progress)
+    model, history = _fit_model(fitted, data.channels, args, progress=args.progress, early_stopping=stopper)
     seconds = time.perf_counter() - start
-    steps = 2 * model.n_frames // 3
+    steps = 2 * len(data.sequences[0]) // 3
     simulated = model.mean_trajectory(steps)
     generator = torch.Generator(device=model.X.device).manual_seed(args.seed)
     samples = model.simulate(steps // 2, samples=5, generator=generator)
     report = _report(model, history, "synthetic:bat", seconds)
     report["simulated_steps"] = steps
+    report["held_out_frames"] = len(pieces[0])
     model.save(out / "model.pt", metadata={"source": "synthetic:bat", "frame_rate": data.frame_rate, "fit": report})
     write_trajectory(out / "simulated.csv", model, simulated)
     plot_latent_space(model, simulated=simulated, samples=samples, path=out / "fig2_latent_space.png",
                       title="Synthetic bat flight: latent space")
-    plot_joint_angles(model, extrapolated=simulated, path=out / "fig3_joint_angles.png")
+    plot_joint_angles(model, extrapolated=simulated, held_out=pieces[0], path=out / "fig3_joint_angles.png")
     plot_loss(history, path=out / "loss.png")
     write_json(out / "report.json", report)
     print(
         f"demo: fitted {model.n_frames} frames of synthetic bat flight ({model.data_dim} joint angles) "
-        f"to a {model.latent_dim}-D GPDM in {seconds:.1f} s (objective {history.final_objective:.3f}), "
-        f"simulated {steps} steps past the data; wrote {out}/"
+        f"to a {model.latent_dim}-D GPDM in {seconds:.1f} s (objective {history.final_objective:.3f}; kept round "
+        f"{stopper.best_round}, whose mean prediction best continues the {len(pieces[0])} held-out frames: "
+        f"{stopper.best_score:.3f} from them per channel), simulated {steps} steps past the fitted frames; "
+        f"wrote {out}/"
     )
     return 0
 
@@ -303,6 +329,11 @@ def register(commands) -> None:
     fit_parser.add_argument("--hold-out", type=held_out_fraction, metavar="FRACTION",
                             help=f"with --early-stopping: the fraction of each sequence held out from the fit "
                             f"(default {DEFAULT_HOLD_OUT:g}); every other channel is hidden over its second half")
+    fit_parser.add_argument("--check", choices=HELD_OUT_CHECKS,
+                            help="with --early-stopping: what is scored on the held-out ends. reconstruction "
+                            "(default): every other channel hidden over each end's second half and reconstructed; "
+                            "rollout: the mean prediction from the end of each fitted part, against the held-out "
+                            "frames, phase-free (torch_gpdm.RolloutError; for steady cyclic motion)")
     fit_parser.set_defaults(run=cmd_fit)
 
     sim_parser = commands.add_parser("simulate", help="simulate a trained model past its training data")
