@@ -76,6 +76,10 @@ def test_an_unseen_flight_is_labelled_from_scratch_without_a_wrong_label(prior):
 
 
 def test_a_lost_torso_is_found_again_by_the_search(prior):
+    """Over 6 fit paths of the prior (the fixture's start and five perturbed by 1e-13, 2026-12-24): no
+    wrong label, nothing labelled in the gap, the search from frame 14 to 18, and 0-3 of the 198
+    marker-frames outside the gap left unlabelled (one path labelled all; the bar had assumed it).
+    A search that never found the torso again would leave the 114 after the gap unlabelled."""
     markers = _flight(36, 1.7, -1.2)
     markers[14:17, 1] = float("nan")  # the second torso marker unseen for three frames
     points, truth = _shuffled(markers, seed=2)
@@ -85,7 +89,8 @@ def test_a_lost_torso_is_found_again_by_the_search(prior):
     assert labels.searched[14:19].any()  # where the torso came back without a labelled history
     # without its torso a frame has no body frame, so its limbs are left unlabelled, not guessed
     assert not given[14:17].any()
-    assert given[:14].all() and given[17:].all()
+    outside = np.concatenate([given[:14], given[17:]])
+    assert (~outside).sum() <= 6  # at least 97 % labelled
 
 
 def test_constant_velocity_history_labelling_is_beaten_where_markers_cross(prior):
