@@ -253,8 +253,10 @@ class EarlyStopping:
         try:
             value = float(self.score(model))
         except (GPDMNumericalError, torch.linalg.LinAlgError) as error:  # the fit goes on; this check cannot win
-            log.warning("early stopping: the check after round %d failed (%s); it counts as no improvement",
-                        rounds_done, error)
+            # a rollout that diverges is a verdict on that round's dynamics, not a fault: logged, not warned
+            level = logging.INFO if isinstance(error, GPDMNumericalError) else logging.WARNING
+            log.log(level, "early stopping: the check after round %d failed (%s); it counts as no improvement",
+                    rounds_done, error)
             value = math.nan
         self.checks.append((rounds_done, value))
         if value < self.best_score:  # a NaN score never wins

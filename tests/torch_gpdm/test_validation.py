@@ -114,7 +114,7 @@ def test_bad_validation_input_is_named():
     torch.testing.assert_close(model.X.detach(), before, rtol=0, atol=0)
 
 
-def test_a_check_that_fails_numerically_counts_as_no_improvement(caplog):
+def test_a_check_that_fails_numerically_counts_as_no_improvement_and_is_logged(caplog):
     from torch_gpdm import GPDMNumericalError
 
     def score(model, calls=[]):
@@ -124,7 +124,7 @@ def test_a_check_that_fails_numerically_counts_as_no_improvement(caplog):
         return 1.0 / len(calls)
 
     model = _model()
-    with caplog.at_level("WARNING", logger="torch_gpdm.validation"):
+    with caplog.at_level("INFO", logger="torch_gpdm.validation"):
         history = model.fit(rounds=6, iterations=3, tol=0.0,
                             early_stopping=EarlyStopping(score, every=2, patience=2)).history
     assert [r for r, _ in history.validation] == [2, 4, 6] and math.isnan(history.validation[1][1])
