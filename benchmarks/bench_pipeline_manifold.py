@@ -52,6 +52,7 @@ def main() -> None:
     parser.add_argument("--kernel", default=default.kernel)
     parser.add_argument("--rounds", type=int, default=default.rounds)
     parser.add_argument("--smoothness", type=float, default=default.smoothness)
+    parser.add_argument("--keep-round", default=default.keep_round)
     args = parser.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="bench_manifold_"))
     met_all = {}
@@ -60,7 +61,8 @@ def main() -> None:
     for trial, source in sources.items():
         options = PipelineOptions(frames=args.frames, every=args.every, frame_rate=1000.0,
                                   length_unit=args.length_unit, balance=args.balance, latent_dim=args.latent_dim,
-                                  kernel=args.kernel, rounds=args.rounds, smoothness=args.smoothness)
+                                  kernel=args.kernel, rounds=args.rounds, smoothness=args.smoothness,
+                                  keep_round=args.keep_round)
         started = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -76,6 +78,7 @@ def main() -> None:
              return_distance=m["return"]["distance"],
              return_single_lag=m["return"]["single_lag"]["distance"], single_lag=m["return"]["single_lag"]["lag"],
              step_ratio=round(m["steps"]["ratio"], 2), cycle_survival=m["cycle"]["ratio"],
+             kept_round=gpdm.get("kept_round"),
              prediction_over_data=m["cycle"].get("last_over_data"),
              diverged=m["cycle"].get("diverged"), targets_met=m["targets_met"], cyclic=m["cyclic"],
              beat_relative=gpdm["beat_relative_channels"], drifting=gpdm["drifting_channels"],
@@ -87,7 +90,7 @@ def main() -> None:
                 shutil.copyfile(root / f"c{trial}" / figure, args.figures / f"c{trial}_{figure}")
     emit(NAME, summary="targets", targets=TARGETS, cyclic=met_all, all_cyclic=all(met_all.values()),
          options={"balance": args.balance, "latent_dim": args.latent_dim, "kernel": args.kernel,
-                  "rounds": args.rounds, "smoothness": args.smoothness})
+                  "rounds": args.rounds, "smoothness": args.smoothness, "keep_round": args.keep_round})
 
 
 if __name__ == "__main__":

@@ -50,7 +50,8 @@ def test_an_out_that_is_a_file_is_refused(cli, tmp_path, markers, no_work):
 
 
 @pytest.mark.parametrize("option", [["--every", "0"], ["--rounds", "0"], ["--latent-dim", "-1"],
-                                    ["--balance", "nan"], ["--frame-rate", "inf"], ["--smoothness", "-1"]])
+                                    ["--balance", "nan"], ["--frame-rate", "inf"], ["--smoothness", "-1"],
+                                    ["--keep-round", "best"], ["--check-every", "0"]])
 def test_bad_options_are_usage_errors(cli, tmp_path, markers, option, no_work):
     ran = cli("pipeline", markers, "--out", tmp_path / "run", *option)
     assert ran.code == 2 and "Traceback" not in ran.err and option[0] in ran.err, ran.err

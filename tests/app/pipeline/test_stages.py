@@ -54,6 +54,28 @@ def test_synthetic_flight_runs_every_stage(synthetic_run):
     assert model.latent_dim == 3 and model.X.dtype == torch.float64
 
 
+def test_the_gpdm_stage_keeps_the_round_whose_rollout_best_follows_the_last_wingbeats(synthetic_run, tmp_path):
+    """keep_round="rollout" checks every check_every rounds and keeps the best check: the kept round is
+    the checks' argmin, and its score is the kept model's RolloutError on the run's last two wingbeats,
+    computed here again; "last" keeps the last round and checks nothing."""
+    from torch_gpdm.validation import RolloutError
+
+    out = _copy(synthetic_run, tmp_path)
+    report = run_pipeline("synthetic", out, _options(check_every=2))
+    gpdm = report["stages"]["gpdm"]
+    model = GPDM.load(out / "model.pt")
+    checks = dict(model.metadata["fit"]["validation"])
+    assert sorted(checks) == [2, 4, 6, 8] and gpdm["kept_round"] == min(checks, key=checks.get)
+    runs = torch.split((model.Y + model.mean).detach(), model.lengths.tolist())
+    ends = [run[-round(2 * gpdm["wingbeat_frames"]):] for run in runs]
+    again = RolloutError(ends, list(range(len(runs))), horizon=3.0)(model)
+    assert again == pytest.approx(checks[gpdm["kept_round"]], rel=1e-9)
+    last = run_pipeline("synthetic", out, _options(keep_round="last"))
+    assert last["stages"]["gpdm"]["kept_round"] == 8 and "validation" not in GPDM.load(out / "model.pt").metadata["fit"]
+    with pytest.raises(ValueError, match="keep_round must be one of"):
+        run_pipeline("synthetic", out, _options(keep_round="best"))
+
+
 def test_synthetic_speed_and_phases_match_the_generator(synthetic_run):
     out, report = synthetic_run
     flight = synthetic_bat_flight(n_frames=SYNTHETIC_FRAMES, frame_rate=120.0, seed=0)

@@ -38,7 +38,8 @@ def cmd_pipeline(args) -> int:
         prior=str(args.prior) if args.prior else None, session_scale=args.session_scale,
         smoothness=args.smoothness, joints=args.joints, length_unit=args.length_unit, latent_dim=args.latent_dim,
         order=args.order, kernel=args.kernel,
-        balance=args.balance, rounds=args.rounds, iterations=args.iterations, phase_smoothing=args.phase_smoothing,
+        balance=args.balance, rounds=args.rounds, iterations=args.iterations, keep_round=args.keep_round,
+        check_every=args.check_every, phase_smoothing=args.phase_smoothing,
         phase_min_length=args.phase_min_length, quick=args.quick or bool(os.environ.get("CI")),
         progress=args.progress)
     with RunLock(Path(args.out)):
@@ -54,7 +55,7 @@ def cmd_pipeline(args) -> int:
 
 def register(commands) -> None:
     """Add ``pipeline`` to the ``torch-gpdm`` subcommands."""
-    from torch_gpdm.app.pipeline.stages import JOINT_SELECTIONS, PipelineOptions
+    from torch_gpdm.app.pipeline.stages import JOINT_SELECTIONS, KEEP_ROUNDS, PipelineOptions
     from torch_gpdm.kernels import DYNAMICS_KERNELS
 
     default = PipelineOptions()  # one source of the defaults, shown in --help
@@ -101,6 +102,12 @@ def register(commands) -> None:
                         help=f"GPDM fit rounds (default {default.rounds})")
     parser.add_argument("--iterations", type=positive_int, default=default.iterations,
                         help=f"L-BFGS iterations per round (default {default.iterations})")
+    parser.add_argument("--keep-round", choices=KEEP_ROUNDS, default=default.keep_round,
+                        help="which round's GPDM to keep: rollout, of checks every --check-every rounds the one whose "
+                        "mean prediction best follows each run's last two wingbeats (torch_gpdm.RolloutError); last, "
+                        f"the last round's (default {default.keep_round})")
+    parser.add_argument("--check-every", type=positive_int, default=default.check_every,
+                        help=f"with --keep-round rollout: rounds between checks (default {default.check_every})")
     parser.add_argument("--phase-smoothing", type=positive_float, help="Gaussian sigma of the speed, frames "
                         "(default half a wingbeat, found from the speed)")
     parser.add_argument("--phase-min-length", type=positive_int, help="shortest flight phase, frames "

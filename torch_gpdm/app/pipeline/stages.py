@@ -45,7 +45,7 @@ from .sources import detect_and_triangulate, source_kind, synthetic_markers
 
 log = logging.getLogger("torch_gpdm.pipeline")
 
-__all__ = ["JOINT_SELECTIONS", "STAGES", "TORSO_DISPLACEMENT", "PipelineOptions", "run_pipeline"]
+__all__ = ["JOINT_SELECTIONS", "KEEP_ROUNDS", "STAGES", "TORSO_DISPLACEMENT", "PipelineOptions", "run_pipeline"]
 
 STAGES = ("markers", "joints", "gpdm", "phases", "figures")
 #: the largest fraction of a channel's frames whose undetermined values may be bridged in time
@@ -53,6 +53,8 @@ MAX_BRIDGED = 0.25
 #: ``paper``: the body's rotation and the determined wing joints; ``observed``: every joint some
 #: marker moves, except the torso displacement
 JOINT_SELECTIONS = ("paper", "observed")
+#: ``PipelineOptions.keep_round``: which round's GPDM the pipeline keeps (see :func:`_round_check`)
+KEEP_ROUNDS = ("rollout", "last")
 #: joint coordinates left out of the GPDM: where the body is, not how it moves
 TORSO_DISPLACEMENT = ("body_x", "body_y", "body_z")
 #: skeleton points that carry the base pose; the speed needs at least three of them
@@ -88,6 +90,11 @@ class PipelineOptions:
     balance: float | str = 10.0  # B-GPDM weight of the dynamics: the cyclic manifold, by measurement (README)
     rounds: int = 100
     iterations: int = 10
+    # which round's model the GPDM stage keeps: "rollout", of checks every check_every rounds the one
+    # whose mean prediction best follows each run's last two wingbeats (steadier over fit paths on
+    # Cynopterus 01-06, README); "last", the last round's
+    keep_round: str = "rollout"
+    check_every: int = 10
     phase_smoothing: float | None = None  # frames; default half a wingbeat (the speed's period)
     phase_min_length: int | None = None  # frames; default one wingbeat
     quick: bool = False
@@ -334,7 +341,7 @@ def _beat_channels(runs: list[torch.Tensor], channels: list[str], joints_summary
 def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
     opts = run.options
     options = {k: getattr(opts, k) for k in ("joints", "latent_dim", "order", "kernel", "balance", "rounds",
-                                             "iterations")}
+                                             "iterations", "keep_round", "check_every")}
 
     def work():
         from torch_gpdm.model import GPDM
@@ -368,7 +375,7 @@ def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
                              f"{opts.latent_dim}")
         model = GPDM(runs, latent_dim=opts.latent_dim, order=opts.order, kernel=opts.kernel, channels=channels)
         model, history = fit(model, balance=opts.balance, rounds=opts.rounds, iterations=opts.iterations,
-                             progress=opts.progress)
+                             progress=opts.progress, early_stopping=_round_check(runs, wingbeat, opts))
         report = history.as_dict()
         report.update(frames=model.n_frames, sequences=len(runs), dims=model.data_dim, latent_dim=model.latent_dim)
         manifold = manifold_report(model, [r.numpy() for r in runs], wingbeat)
@@ -383,12 +390,32 @@ def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
         summary = {"channels": channels, "frames": int(model.n_frames), "sequences": len(runs),
                    "bridged_values": bridged,
                    "final_objective": float(history.final_objective), "rounds": int(history.rounds),
+                   "kept_round": history.best_round or int(history.rounds),
                    "wingbeat_frames": wingbeat, "wingbeat_marker": flapping,
                    "beat_relative_channels": course.get("beat_relative", []),
                    "drifting_channels": course.get("drifting", {}), "manifold": manifold}
         return ["model.pt", "latents.csv"], summary
 
     return run.stage("gpdm", options, {}, work)
+
+
+#: ``keep_round="rollout"``: the mean prediction runs this many times the wingbeats it is compared with
+ROLLOUT_HORIZON = 3.0
+
+
+def _round_check(runs: list[torch.Tensor], wingbeat: float | None, opts: PipelineOptions):
+    """``keep_round="rollout"``: an :class:`~torch_gpdm.validation.EarlyStopping` that never stops the
+    fit but keeps, of its checks, the round whose mean prediction, rolled on from the end of each run
+    for 6 wingbeats, best follows that run's last two (:class:`~torch_gpdm.validation.RolloutError`;
+    these frames are fitted, so this chooses a round, it does not validate one). Without a wingbeat,
+    each run's last quarter. ``"last"``: ``None``."""
+    from torch_gpdm.validation import EarlyStopping, RolloutError
+
+    if opts.keep_round == "last":
+        return None
+    ends = [run[-min(len(run), max(2, round(2 * wingbeat) if wingbeat else len(run) // 4)):] for run in runs]
+    check = RolloutError(ends, list(range(len(runs))), horizon=ROLLOUT_HORIZON)
+    return EarlyStopping(check, every=min(opts.check_every, opts.rounds), patience=opts.rounds)
 
 
 def _wingbeat(run: _Run) -> tuple[str | None, float | None]:
@@ -523,6 +550,9 @@ def run_pipeline(source, out, options: PipelineOptions | None = None) -> dict:
         raise ValueError(f"latent_dim must be >= 1, got {options.latent_dim}")
     if options.joints not in JOINT_SELECTIONS:
         raise ValueError(f"joints must be one of {JOINT_SELECTIONS}, got {options.joints!r}")
+    if options.keep_round not in KEEP_ROUNDS or options.check_every < 1:
+        raise ValueError(f"keep_round must be one of {KEEP_ROUNDS} and check_every >= 1, got {options.keep_round!r} "
+                         f"and {options.check_every!r}")
     if not (np.isfinite(options.session_scale) and options.session_scale > 0):
         raise ValueError(f"session_scale must be a positive number, got {options.session_scale!r}")
     kind = source_kind(source)
