@@ -37,6 +37,29 @@ def _balance(text: str):
     return "auto" if text == "auto" else float(text)
 
 
+#: the README's figures: each kind of a trial's figures, all trials side by side
+MONTAGES = {"manifold": "fig2_latent_space.png", "joints": "fig3_joint_angles.png", "phases": "fig4_flight_phases.png"}
+
+
+def _montage(root: Path, trials: list[str], folder: Path) -> None:
+    import matplotlib.image as image
+
+    from torch_gpdm.plotting import finish_figure, new_figure
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for kind, name in MONTAGES.items():
+        panels = [image.imread(root / f"c{trial}" / name) for trial in trials]
+        columns = 3 if len(panels) > 2 else len(panels)
+        rows = -(-len(panels) // columns)
+        height, width = panels[0].shape[:2]
+        figure = new_figure(columns * width / 100 * 0.66, rows * (height / 100 * 0.66 + 0.3))
+        for axes, trial, panel in zip(figure.subplots(rows, columns, squeeze=False).flat, trials, panels):
+            axes.imshow(panel)
+            axes.set_title(f"Cynopterus {trial}")
+            axes.axis("off")
+        finish_figure(figure, folder / f"{kind}_cynopterus_{trials[0]}-{trials[-1]}.png")
+
+
 def main() -> None:
     default = PipelineOptions()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -47,6 +70,8 @@ def main() -> None:
     parser.add_argument("--length-unit", default=default.length_unit)
     parser.add_argument("--out", type=Path, help="keep the runs here (default: a temporary folder)")
     parser.add_argument("--figures", type=Path, help="copy each trial's figures here")
+    parser.add_argument("--montage", type=Path, help="write the README's figures here: each kind of figure of "
+                        "every trial side by side (manifold_, joints_ and phases_cynopterus_01-06.png)")
     parser.add_argument("--balance", type=_balance, default=default.balance)
     parser.add_argument("--latent-dim", type=int, default=default.latent_dim)
     parser.add_argument("--kernel", default=default.kernel)
@@ -88,6 +113,8 @@ def main() -> None:
             args.figures.mkdir(parents=True, exist_ok=True)
             for figure in ("fig2_latent_space.png", "fig3_joint_angles.png", "fig4_flight_phases.png"):
                 shutil.copyfile(root / f"c{trial}" / figure, args.figures / f"c{trial}_{figure}")
+    if args.montage and not args.file:
+        _montage(root, args.trials, args.montage)
     emit(NAME, summary="targets", targets=TARGETS, cyclic=met_all, all_cyclic=all(met_all.values()),
          options={"balance": args.balance, "latent_dim": args.latent_dim, "kernel": args.kernel,
                   "rounds": args.rounds, "smoothness": args.smoothness, "keep_round": args.keep_round})
