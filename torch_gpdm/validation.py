@@ -159,9 +159,11 @@ def distance_to_polyline(points: torch.Tensor, line: torch.Tensor) -> torch.Tens
 
 class RolloutError:
     """``score(model)``: how far ``model``'s mean prediction, rolled on from the end of a fitted sequence,
-    strays from that sequence's held-out continuation, in the data's units.
+    strays from a piece of the motion it should go on with, in the data's units. The piece is the
+    sequence's held-out continuation (a validation, as the demo uses it) or its own last frames (a choice
+    among rounds that checks nothing held out, as the pipeline's ``keep_round="rollout"``).
 
-    For each held-out piece ``(T_i, D)``, the mean prediction runs ``horizon * T_i`` steps from the last
+    For each piece ``(T_i, D)``, the mean prediction runs ``horizon * T_i`` steps from the last
     latent states of the sequence it continues and is mapped to observations. The score is
     ``(a + b) / 2`` per channel (divided by ``sqrt(D)``), averaged over pieces by their frames: ``a`` is
     the mean distance of the predicted frames from the piece's path, ``b`` the mean distance of the
@@ -173,7 +175,7 @@ class RolloutError:
     improvement.
 
     Args:
-        pieces: held-out continuations ``(T_i, D)`` with ``T_i >= 2``, complete (no NaN).
+        pieces: the motion each sequence should go on with ``(T_i, D)``, ``T_i >= 2``, complete (no NaN).
         sequences: for each piece, the index of the fitted sequence it continues
             (``split_tails(..., with_index=True)``).
         horizon: how many times each piece's length to roll out (``>= 1``).
