@@ -328,7 +328,6 @@ def plot_joint_angles(model, *, extrapolated=None, held_out=None, channels=None,
         if truth is not None:
             axes.plot(np.arange(n_frames, n_frames + truth.shape[0]), truth[:, column], color=HELD_OUT_COLOR,
                       lw=1.0, gid="held-out", label="held-out data" if first else "_nolegend_")
-            axes.axvline(n_frames - 0.5, color="grey", lw=0.8, ls=":")
         if future is not None:
             sd = np.sqrt(future_var[:, column])
             axes.fill_between(future_frames, future_mean[:, column] - 2 * sd, future_mean[:, column] + 2 * sd,
@@ -336,6 +335,7 @@ def plot_joint_angles(model, *, extrapolated=None, held_out=None, channels=None,
                               label="extrapolation ± 2 sd" if first else "_nolegend_")
             axes.plot(future_frames, future_mean[:, column], color=MEAN_COLOR, lw=1.2, gid="extrapolation",
                       label="extrapolation" if first else "_nolegend_")
+        if truth is not None or future is not None:  # where the fitted frames end
             axes.axvline(n_frames - 0.5, color="grey", lw=0.8, ls=":")
         axes.set_title(model.channels[column] if model.channels is not None else f"channel {column}",
                        fontsize="medium")
