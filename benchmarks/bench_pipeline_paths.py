@@ -24,7 +24,7 @@ import torch
 
 from torch_gpdm import GPDM, fit
 from torch_gpdm.app.pipeline.cycles import manifold_report
-from torch_gpdm.app.pipeline.stages import KEEP_ROUNDS, PipelineOptions, _round_check
+from torch_gpdm.app.pipeline.stages import KEEP_ROUNDS, PipelineOptions, round_check
 
 from _common import emit, perturb_latents
 
@@ -61,7 +61,7 @@ def main() -> None:
                     started = time.perf_counter()
                     history = fit(model, balance=options.balance, rounds=options.rounds,
                                   iterations=options.iterations,
-                                  early_stopping=_round_check(runs, wingbeat, options)).history
+                                  early_stopping=round_check(runs, wingbeat, options)).history
                     seconds = time.perf_counter() - started
                     report = manifold_report(model, [r.numpy() for r in runs], wingbeat)
                 cyclic += report["cyclic"]

@@ -45,7 +45,8 @@ from .sources import detect_and_triangulate, source_kind, synthetic_markers
 
 log = logging.getLogger("torch_gpdm.pipeline")
 
-__all__ = ["JOINT_SELECTIONS", "KEEP_ROUNDS", "STAGES", "TORSO_DISPLACEMENT", "PipelineOptions", "run_pipeline"]
+__all__ = ["JOINT_SELECTIONS", "KEEP_ROUNDS", "STAGES", "TORSO_DISPLACEMENT", "PipelineOptions", "round_check",
+           "run_pipeline"]
 
 STAGES = ("markers", "joints", "gpdm", "phases", "figures")
 #: the largest fraction of a channel's frames whose undetermined values may be bridged in time
@@ -53,7 +54,7 @@ MAX_BRIDGED = 0.25
 #: ``paper``: the body's rotation and the determined wing joints; ``observed``: every joint some
 #: marker moves, except the torso displacement
 JOINT_SELECTIONS = ("paper", "observed")
-#: ``PipelineOptions.keep_round``: which round's GPDM the pipeline keeps (see :func:`_round_check`)
+#: ``PipelineOptions.keep_round``: which round's GPDM the pipeline keeps (see :func:`round_check`)
 KEEP_ROUNDS = ("rollout", "last")
 #: joint coordinates left out of the GPDM: where the body is, not how it moves
 TORSO_DISPLACEMENT = ("body_x", "body_y", "body_z")
@@ -375,7 +376,7 @@ def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
                              f"{opts.latent_dim}")
         model = GPDM(runs, latent_dim=opts.latent_dim, order=opts.order, kernel=opts.kernel, channels=channels)
         model, history = fit(model, balance=opts.balance, rounds=opts.rounds, iterations=opts.iterations,
-                             progress=opts.progress, early_stopping=_round_check(runs, wingbeat, opts))
+                             progress=opts.progress, early_stopping=round_check(runs, wingbeat, opts))
         report = history.as_dict()
         report.update(frames=model.n_frames, sequences=len(runs), dims=model.data_dim, latent_dim=model.latent_dim)
         manifold = manifold_report(model, [r.numpy() for r in runs], wingbeat)
@@ -403,7 +404,7 @@ def _gpdm_stage(run: _Run, joints_summary: dict) -> dict:
 ROLLOUT_HORIZON = 3.0
 
 
-def _round_check(runs: list[torch.Tensor], wingbeat: float | None, opts: PipelineOptions):
+def round_check(runs: list[torch.Tensor], wingbeat: float | None, opts: PipelineOptions):
     """``keep_round="rollout"``: an :class:`~torch_gpdm.validation.EarlyStopping` that never stops the
     fit but keeps, of its checks, the round whose mean prediction, rolled on from the end of each run
     for 6 wingbeats, best follows that run's last two (:class:`~torch_gpdm.validation.RolloutError`;
