@@ -17,6 +17,7 @@ own. Prints one JSON line per configuration.
     python benchmarks/bench_scaling.py --converge 20000 --inducing 200   # a fit to convergence
     python benchmarks/bench_scaling.py --converge 20000 --score-rounds 10 50 100   # ... scored on a new flight
     python benchmarks/bench_scaling.py --converge 20000 --early-stopping 5 2       # ... stopped on another one
+    python benchmarks/bench_scaling.py --converge 2000 --hold-dynamics --observation-noise 0.5   # ... some held
     python benchmarks/bench_scaling.py --held-out 2000 --inducing 200    # sparse vs exact on unseen frames
     python benchmarks/bench_scaling.py --real cmu35             # real data: per evaluation, exact and sparse
     python benchmarks/bench_scaling.py --real cmu35 --fit [--exact]      # real data: a fit to convergence
@@ -138,15 +139,28 @@ def held_out_errors(model: GPDM, flight) -> dict:
 
 def noise_sd(kernel) -> float:
     """A kernel's noise standard deviation ``beta^-1/2``."""
-    return float(f"{math.exp(-0.5 * float(kernel.log_params[kernel.names.index('beta')])):.4g}")
+    return float(f"{math.exp(-0.5 * float(kernel.log_params.detach()[kernel.names.index('beta')])):.4g}")
+
+
+def hold(kernel, values: dict[str, float | None]) -> None:
+    """Keep ``kernel``'s parameters ``values`` (name -> value, ``None``: where it starts) where they are during
+    a fit, by zeroing their gradient (autograd fits only: the exact model's hand-written gradient ignores it)."""
+    with torch.no_grad():
+        for name, value in values.items():
+            if value is not None:
+                kernel.log_params[kernel.names.index(name)] = math.log(value)
+    free = torch.tensor([name not in values for name in kernel.names], dtype=kernel.log_params.dtype)
+    kernel.log_params.register_hook(lambda grad: grad * free)
 
 
 def converge(label: str, sequences: list[np.ndarray], inducing: int | None, rounds: int, tol: float,
-             score_rounds: set[int] = frozenset(), early: tuple[int, int] | None = None) -> dict:
+             score_rounds: set[int] = frozenset(), early: tuple[int, int] | None = None,
+             hold_dynamics: bool = False, observation_noise: float | None = None) -> dict:
     """A fit to convergence; in the rounds ``score_rounds`` (synthetic flights only) the held-out flight's
     errors and both kernels' noise standard deviations are recorded, with the clock stopped. ``early``
     ``(every, patience)``: early stopping on another held-out flight (its time counts), and the kept model
-    scored on the first."""
+    scored on the first. ``hold_dynamics``: the dynamics kernel's hyperparameters stay at their initial
+    values; ``observation_noise``: the observation noise is held at this standard deviation (sparse only)."""
     flight = held_out_flight() if score_rounds or early else None
     stopper = None
     if early:
@@ -156,6 +170,10 @@ def converge(label: str, sequences: list[np.ndarray], inducing: int | None, roun
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         model = GPDM(sequences, 3, inducing=inducing)
+        if hold_dynamics:
+            hold(model.dyn_kernel, dict.fromkeys(model.dyn_kernel.names))
+        if observation_noise is not None:
+            hold(model.obs_kernel, {"beta": observation_noise ** -2})
         start = time.perf_counter()
         paused = 0.0
 
@@ -167,7 +185,9 @@ def converge(label: str, sequences: list[np.ndarray], inducing: int | None, roun
                 stop = time.perf_counter()
                 scores.append({"round": round_index + 1, "fit_seconds": round(elapsed, 1),
                                "objective": round(objective, 1), "observation_noise_sd": noise_sd(model.obs_kernel),
-                               "dynamics_noise_sd": noise_sd(model.dyn_kernel), **held_out_errors(model, flight)})
+                               "dynamics_noise_sd": noise_sd(model.dyn_kernel),
+                               "latent_rms": round(float(model.X.detach().pow(2).mean().sqrt()), 3),
+                               **held_out_errors(model, flight)})
                 paused += time.perf_counter() - stop
 
         history = fit(model, rounds=rounds, tol=tol, callback=progress, early_stopping=stopper).history
@@ -178,6 +198,8 @@ def converge(label: str, sequences: list[np.ndarray], inducing: int | None, roun
               "peak_rss_mb": round(peak_mb(), 1)}
     if scores:
         record["held_out_by_round"] = scores
+    if hold_dynamics or observation_noise is not None:
+        record["held"] = {"dynamics": hold_dynamics, "observation_noise_sd": observation_noise}
     if stopper is not None:
         record.update(early_stopping={"every": early[0], "patience": early[1], "checks": history.validation,
                                       "kept_round": history.best_round, "stopped_early": history.stopped_early},
@@ -211,7 +233,8 @@ def _child(args) -> None:
         record = held_out(args.held_out, args.inducing, args.rounds)
     elif args.converge or args.fit:
         record = converge(*data_for(args), inducing, args.rounds, args.tol, set(args.score_rounds),
-                          tuple(args.early_stopping) if args.early_stopping else None)
+                          tuple(args.early_stopping) if args.early_stopping else None, args.hold_dynamics,
+                          args.observation_noise)
     else:
         record = one_evaluation(*data_for(args), inducing)
     print(json.dumps(record), flush=True)
@@ -234,6 +257,10 @@ def main() -> None:
     parser.add_argument("--early-stopping", type=int, nargs=2, metavar=("EVERY", "PATIENCE"),
                         help="with --converge: check the model on another held-out flight every EVERY rounds and "
                              "stop after PATIENCE checks without a better one (torch_gpdm.EarlyStopping)")
+    parser.add_argument("--hold-dynamics", action="store_true",
+                        help="with --converge (sparse): the dynamics kernel's hyperparameters stay at their initial values")
+    parser.add_argument("--observation-noise", type=float, metavar="SD",
+                        help="with --converge (sparse): hold the observation noise at this standard deviation")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.fit and not args.real:
@@ -244,6 +271,10 @@ def main() -> None:
         parser.error("--score-rounds goes with --converge (a held-out synthetic flight)")
     if args.early_stopping and (not args.converge or min(args.early_stopping) < 1):
         parser.error("--early-stopping EVERY PATIENCE goes with --converge, both >= 1")
+    if (args.hold_dynamics or args.observation_noise is not None) and (not args.converge or args.exact):
+        parser.error("--hold-dynamics and --observation-noise go with --converge and the sparse model")
+    if args.observation_noise is not None and not args.observation_noise > 0:
+        parser.error(f"--observation-noise must be > 0, got {args.observation_noise}")
     if any(r < 1 for r in args.score_rounds):
         parser.error(f"--score-rounds must be rounds >= 1, got {args.score_rounds}")
     if args.child:
@@ -256,6 +287,10 @@ def main() -> None:
         common += ["--score-rounds", *map(str, args.score_rounds)]
     if args.early_stopping:
         common += ["--early-stopping", *map(str, args.early_stopping)]
+    if args.hold_dynamics:
+        common += ["--hold-dynamics"]
+    if args.observation_noise is not None:
+        common += ["--observation-noise", str(args.observation_noise)]
     if args.converge or args.fit:
         jobs = [(["--converge", str(args.converge)] if args.converge else ["--fit"]) + (["--exact"] if args.exact else [])]
     elif args.real:
