@@ -258,7 +258,7 @@ def main() -> None:
                         help="with --converge: check the model on another held-out flight every EVERY rounds and "
                              "stop after PATIENCE checks without a better one (torch_gpdm.EarlyStopping)")
     parser.add_argument("--hold-dynamics", action="store_true",
-                        help="with --converge (sparse): the dynamics kernel's hyperparameters stay at their initial values")
+                        help="with --converge (sparse): hold the dynamics kernel's hyperparameters where they start")
     parser.add_argument("--observation-noise", type=float, metavar="SD",
                         help="with --converge (sparse): hold the observation noise at this standard deviation")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
