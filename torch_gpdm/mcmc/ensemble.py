@@ -169,7 +169,7 @@ def run_emcee(
         if generator is None:
             generator = torch.Generator()
             generator.seed()
-        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator, device=generator.device))
         random_state = np.random.RandomState(seed).get_state()
         target = _NumpyTarget(log_prob, initial.dtype, initial.device)
         start_lp = torch.as_tensor(target(initial.cpu().numpy()))

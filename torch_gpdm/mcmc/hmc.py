@@ -291,6 +291,9 @@ class HMC:
         if isinstance(warmup, bool) or int(warmup) != warmup or warmup < 0:
             raise ValueError(f"warmup must be a non-negative integer, got {warmup!r}")
         generator = generator if generator is not None else torch.Generator(device=initial.device)
+        if generator.device.type != initial.device.type:
+            raise ValueError(f"the generator is on {generator.device} but the chains on {initial.device}: HMC draws "
+                             f"its momenta beside the chains, so pass torch.Generator(device={str(initial.device)!r})")
         position = initial.detach().clone()
         log_prob, grad = self._evaluate(position)
         bad = (~(torch.isfinite(log_prob) & torch.isfinite(grad).all(-1))).nonzero().flatten().tolist()

@@ -100,11 +100,17 @@ def sample_hyperparameters(
     whose ``samples`` are ``(C, n, k)`` log values.
     """
     target = HyperparameterTarget(model, balance=balance, latents=latents)
-    generator = generator if generator is not None else torch.Generator().manual_seed(0)
     centre = target.initial()
+    # HMC draws its momenta on the chains' device, with this generator: they must agree (a GPU model).
+    generator = generator if generator is not None else torch.Generator(device=centre.device).manual_seed(0)
+
+    def near_centre(count: int) -> torch.Tensor:  # (count, k) starts, drawn where the generator lives
+        noise = torch.randn(count, target.dim, dtype=centre.dtype, generator=generator, device=generator.device)
+        return centre + 1e-3 * noise.to(centre.device)
+
     if method == "hmc":
         chains = 4 if chains is None else chains
-        initial = centre + 1e-3 * torch.randn(chains, target.dim, dtype=centre.dtype, generator=generator)
+        initial = near_centre(chains)
         options = {"n_steps": 10, "adapt_mass": True, **options}
         return target, run_hmc(target, initial, samples=samples, warmup=warmup, generator=generator,
                                progress=progress, **options)
@@ -112,7 +118,7 @@ def sample_hyperparameters(
         from torch_gpdm.mcmc.ensemble import run_emcee
 
         walkers = 2 * target.dim + 2 if chains is None else chains
-        initial = centre + 1e-3 * torch.randn(walkers, target.dim, dtype=centre.dtype, generator=generator)
+        initial = near_centre(walkers)
         return target, run_emcee(target, initial, steps=samples, burn=warmup, generator=generator,
                                  progress=progress, **options)
     raise ValueError(f"method must be 'hmc' or 'emcee', got {method!r}")
