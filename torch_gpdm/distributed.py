@@ -12,17 +12,24 @@ Backward of the summing ``all_reduce`` is another ``all_reduce`` of the gradient
 same objective), which makes each rank's gradient ``world`` times its share; :func:`sync_gradients`
 sums and divides by ``world``.
 
+Early stopping works across ranks too: every rank holds the whole model, so rank 0 alone scores it on
+the held-out data and broadcasts the score (:class:`RankZeroScore`), and every rank makes the same
+decision and keeps the same round.
+
 Launch with torchrun: ``torchrun --nproc-per-node 2 -m torch_gpdm.app fit DATA --inducing 256 --out m.pt``.
 """
 
 from __future__ import annotations
 
 import datetime
+import math
 import os
 from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
+
+from .errors import GPDMNumericalError
 
 #: how long a collective waits for a rank before it fails (a rank that died, or never started)
 DEFAULT_TIMEOUT_S = 120.0
@@ -152,3 +159,44 @@ def sync_gradients(params) -> None:
     for g in grads:
         g.copy_(flat[offset:offset + g.numel()].reshape(g.shape))
         offset += g.numel()
+
+
+class RankZeroScore:
+    """An early-stopping score ``score(model) -> float`` that rank 0 of ``shard``'s process group computes
+    and broadcasts, so that every rank of a data-parallel fit stops at, and keeps, the same round.
+
+    A check that fails numerically on rank 0 (a diverged rollout) fails on every rank, and counts as no
+    improvement there as it does on one process; any other error on rank 0 is raised there and becomes a
+    :class:`DistributedError` on the others, at once rather than at the collective's timeout."""
+
+    _SCORED, _CHECK_FAILED, _RANK_ZERO_FAILED = 0.0, 1.0, 2.0
+
+    def __init__(self, score, shard: FrameShard):
+        self.score, self.shard = score, shard
+
+    def check(self, model) -> None:
+        """The wrapped score's own check of the held-out data against ``model`` (every rank: it is cheap)."""
+        if hasattr(self.score, "check"):
+            self.score.check(model)
+
+    def __call__(self, model) -> float:
+        # (score, status) in one broadcast, on the model's device (gloo: CPU, NCCL: the rank's GPU)
+        message = torch.tensor([math.nan, self._SCORED], dtype=torch.float64, device=model.X.device)
+        error = None
+        if self.shard.rank == 0:
+            try:
+                message[0] = float(self.score(model))
+            except (GPDMNumericalError, torch.linalg.LinAlgError) as caught:
+                message[1], error = self._CHECK_FAILED, caught
+            except BaseException as caught:  # told to the other ranks first, so that they do not wait for it
+                message[1], error = self._RANK_ZERO_FAILED, caught
+        _collective(lambda tensor: dist.broadcast(tensor, src=0), message)
+        if error is not None:
+            raise error
+        status = float(message[1])
+        if status == self._CHECK_FAILED:
+            raise GPDMNumericalError("rank 0's early-stopping check failed numerically (its log says why)")
+        if status == self._RANK_ZERO_FAILED:
+            raise DistributedError(f"rank 0's early-stopping check raised an error, so rank {self.shard.rank} stops "
+                                   "too; see rank 0's own error")
+        return float(message[0])

@@ -33,7 +33,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .constraints import LOG_LOWER, LOG_UPPER
-from .distributed import sync_gradients
+from .distributed import RankZeroScore, sync_gradients
 from .dynamics import resolve_balance
 from .errors import GPDMNumericalError
 from .lbfgs import LBFGS
@@ -241,6 +241,11 @@ def _keep_best(model: GPDM, early_stopping: EarlyStopping, history: FitHistory,
     if best is not None and early_stopping.best_round != history.rounds:
         _restore(model, best)
     history.validation, history.best_round = list(early_stopping.checks), early_stopping.best_round
+    if history.best_round is None:  # the fit may have stopped on failed checks alone: say so
+        log.warning("early stopping: every held-out check failed (rounds %s; e.g. a rollout that diverged), so "
+                    "the model is left at its last round, %d, unvalidated", [r for r, _ in early_stopping.checks],
+                    history.rounds)
+        return
     log.info("early stopping: kept round %s of %d (held-out score %.6g; checks %s)", history.best_round,
              history.rounds, early_stopping.best_score, ", ".join(f"{r}: {v:.4g}" for r, v in early_stopping.checks))
 
@@ -278,7 +283,9 @@ def fit(
         callback: called as ``callback(round, objective)`` after each round.
         early_stopping: a :class:`~torch_gpdm.validation.EarlyStopping` that scores the model on
             held-out data every few rounds, stops the fit when it stops improving and leaves the
-            model at its best check (its time counts in the fit's); its checks start afresh.
+            model at its best check (its time counts in the fit's); its checks start afresh. In a
+            data-parallel fit rank 0 scores and every rank stops at and keeps the same round
+            (:class:`~torch_gpdm.distributed.RankZeroScore`).
         threads: torch intra-op threads during the fit, restored afterwards. ``"auto"``: one
             thread for CPU models of at most ``SMALL_FIT_FRAMES`` frames, whose kernel matrices
             are too small to split (waking OpenMP threads for a 130 x 130 Cholesky cost more than
@@ -298,12 +305,18 @@ def fit(
         raise ValueError(f"rounds and iterations must be >= 1, got {rounds} and {iterations}")
     if learn_w and getattr(model, "shard", None) is not None:
         raise ValueError("learn_w is for fits on one process: a data-parallel fit sets w in closed form only")
-    if early_stopping is not None and getattr(model, "shard", None) is not None:
-        raise ValueError("early_stopping is for fits on one process: a rank holds only its shard's latents")
     lam = resolve_balance(balance, model.data_dim, model.latent_dim)
-    with _intra_op_threads(_fit_threads(model, threads)):
-        return _fit(model, schedule, lam, rounds, iterations, tol, update_w, learn_w, progress, callback,
-                    early_stopping)
+    shard = getattr(model, "shard", None)
+    across_ranks = early_stopping is not None and shard is not None and shard.world > 1
+    if across_ranks:  # every rank holds the whole model: rank 0 scores it, every rank gets the score
+        user_score, early_stopping.score = early_stopping.score, RankZeroScore(early_stopping.score, shard)
+    try:
+        with _intra_op_threads(_fit_threads(model, threads)):
+            return _fit(model, schedule, lam, rounds, iterations, tol, update_w, learn_w, progress, callback,
+                        early_stopping)
+    finally:
+        if across_ranks:
+            early_stopping.score = user_score
 
 
 def _fit(model: GPDM, schedule: str, lam: float, rounds: int, iterations: int, tol: float, update_w: bool,

@@ -1,5 +1,6 @@
 """Data-parallel training on torch.distributed: two gloo processes on this machine give the same
-objective, gradients and fitted parameters as one process, and a rank that dies is a clear error."""
+objective, gradients and fitted parameters as one process (with early stopping too), and a rank that
+dies, or whose early-stopping check fails, is a clear error."""
 
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ from torch_gpdm.distributed import FrameShard, shard_model
 from torch_gpdm.training import fit
 
 WORKER = Path(__file__).with_name("distributed_worker.py")
+sys.path.insert(0, str(WORKER.parent))
+from distributed_worker import early_stopping_fit  # noqa: E402  (the worker's own run, on one process)
 
 
 def _flight(n=150, seed=0):
@@ -77,6 +80,27 @@ def test_two_processes_fit_the_single_process_model(tmp_path, data):
         torch.testing.assert_close(shared[name], value, rtol=1e-6, atol=1e-6, msg=name)
 
 
+def test_two_processes_stop_early_at_the_single_process_round_with_its_model(tmp_path, data):
+    results = _two_ranks("early", data, tmp_path / "early.pt")
+    assert all(code == 0 for code, _ in results), results
+    shared = torch.load(tmp_path / "early.pt")
+    model, history = early_stopping_fit(np.load(data), {"inducing": 12}, distributed=False)
+    assert history.stopped_early and history.rounds < 10  # the case being tested: a stop and an earlier round kept
+    assert (shared["best_round"], shared["rounds"], shared["stopped_early"]) == (history.best_round, history.rounds,
+                                                                               True)
+    assert [r for r, _ in shared["checks"]] == [r for r, _ in history.validation]
+    np.testing.assert_allclose([v for _, v in shared["checks"]], [v for _, v in history.validation], rtol=1e-6)
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(shared["state"][name], value, rtol=1e-6, atol=1e-6, msg=name)
+
+
+def test_a_failing_check_on_rank_zero_is_a_clear_error_on_the_other_rank(tmp_path, data):
+    (code0, err0), (code1, err1) = _two_ranks("early-dies", data, tmp_path / "none.pt", timeout=120)
+    assert code0 == 7 and "the scorer broke" in err0, err0
+    # told by rank 0 at once, not left to time out in the next collective
+    assert code1 == 6 and "rank 0's early-stopping check raised an error" in err1, err1
+
+
 def test_a_rank_that_dies_is_a_clear_error_not_a_hang(tmp_path, data):
     (code0, err0), (code1, _) = _two_ranks("die", data, tmp_path / "none.pt", timeout=120)
     assert code1 == 3
@@ -95,6 +119,24 @@ def test_torchrun_fit_writes_one_checkpoint_like_a_single_process(tmp_path, data
     assert run.returncode == 0, run.stderr[-2000:]
     assert "on 2 processes" in run.stdout
     one, two = GPDM.load(single), GPDM.load(shared)
+    for name, value in one.state_dict().items():
+        torch.testing.assert_close(two.state_dict()[name], value, rtol=1e-6, atol=1e-6, msg=name)
+
+
+def test_torchrun_fit_with_early_stopping_keeps_the_single_process_round(tmp_path, data):
+    single, shared = tmp_path / "single.pt", tmp_path / "shared.pt"
+    options = ["--latent-dim", "2", "--inducing", "12", "--rounds", "10", "--early-stopping", "2", "1"]
+    app = [sys.executable, "-m", "torch_gpdm.app", "fit", str(data), *options]
+    subprocess.run([*app, "--out", str(single)], check=True, capture_output=True, timeout=240)
+    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                          "-m", "torch_gpdm.app", "fit", str(data), *options, "--out", str(shared)],
+                         capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "on 2 processes" in run.stdout and "kept round" in run.stdout
+    one, two = GPDM.load(single), GPDM.load(shared)
+    assert one.metadata["fit"]["stopped_early"]  # the case being tested: a stop, and an earlier round kept
+    assert two.metadata["fit"]["best_round"] == one.metadata["fit"]["best_round"] < one.metadata["fit"]["rounds"]
+    assert [r for r, _ in two.metadata["fit"]["validation"]] == [r for r, _ in one.metadata["fit"]["validation"]]
     for name, value in one.state_dict().items():
         torch.testing.assert_close(two.state_dict()[name], value, rtol=1e-6, atol=1e-6, msg=name)
 

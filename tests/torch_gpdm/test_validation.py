@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from torch_gpdm import GPDM, EarlyStopping, ReconstructionError, RolloutError, validation
+from torch_gpdm import GPDM, EarlyStopping, GPDMNumericalError, ReconstructionError, RolloutError, validation
 from torch_gpdm.datasets import synthetic_bat_flight
 from torch_gpdm.reconstruct import reconstruct_missing
 from torch_gpdm.validation import alternate_channels_check, distance_to_polyline, hide_channels, split_tails
@@ -115,8 +115,6 @@ def test_bad_validation_input_is_named():
 
 
 def test_a_check_that_fails_numerically_counts_as_no_improvement_and_is_logged(caplog):
-    from torch_gpdm import GPDMNumericalError
-
     def score(model, calls=[]):
         calls.append(1)
         if len(calls) == 2:
@@ -131,15 +129,25 @@ def test_a_check_that_fails_numerically_counts_as_no_improvement_and_is_logged(c
     assert history.best_round == 6 and "check after round 4 failed" in caplog.text
 
 
-def test_a_second_fit_starts_its_checks_afresh_and_a_data_parallel_fit_is_refused():
+def test_a_fit_whose_every_check_fails_says_so_and_keeps_its_last_round(caplog):
+    def diverging(model):
+        raise GPDMNumericalError("the rollout diverged")
+
+    model = _model()
+    with caplog.at_level("WARNING", logger="torch_gpdm.training"):
+        history = model.fit(rounds=6, iterations=3, tol=0.0,
+                            early_stopping=EarlyStopping(diverging, every=2, patience=1)).history
+    assert history.best_round is None and history.stopped_early and history.rounds == 2
+    assert math.isnan(history.validation[0][1]) and history.final_objective == history.objective[-1]
+    assert "every held-out check failed" in caplog.text
+
+
+def test_a_second_fit_starts_its_checks_afresh():
     model = _model()
     stopper = EarlyStopping(_Scripted([3.0, 2.0, 1.0, 0.5]), every=2, patience=1)
     model.fit(rounds=4, iterations=3, tol=0.0, early_stopping=stopper)
     history = model.fit(rounds=4, iterations=3, tol=0.0, early_stopping=stopper).history
     assert history.validation == [(2, 1.0), (4, 0.5)] and history.best_round == 4
-    model.shard = object()  # stands in for torch_gpdm.distributed's shard: refused before any work
-    with pytest.raises(ValueError, match="early_stopping is for fits on one process"):
-        model.fit(rounds=2, early_stopping=stopper)
 
 
 def test_split_tails_holds_out_the_end_of_each_long_enough_sequence():

@@ -150,8 +150,6 @@ def cmd_fit(args) -> int:
         raise ValueError("--hold-out sets what --early-stopping checks on: give --early-stopping EVERY PATIENCE too")
     if args.check is not None and args.early_stopping is None:
         raise ValueError("--check says what --early-stopping scores: give --early-stopping EVERY PATIENCE too")
-    if args.early_stopping is not None and world > 1:
-        raise ValueError(f"--early-stopping is for fits on one process, not {world}: a rank holds only its shard")
     data = _load_data(args)
     sequences, stopper, held_out = data.sequences, None, 0
     if args.early_stopping is not None:
@@ -183,6 +181,9 @@ def cmd_fit(args) -> int:
     if history.best_round is not None:  # the best check's score (a failed check is NaN and never the best)
         kept = (f"; kept round {history.best_round} (held-out error {dict(history.validation)[history.best_round]:.4g}"
                 f"{', stopped early' if history.stopped_early else ''})")
+    elif history.validation:
+        failed = ", ".join(str(r) for r, _ in history.validation)
+        kept = f"; every held-out check failed (rounds {failed}): last round kept"
     print(
         f"fitted {model.n_frames} frames x {model.data_dim} dims -> q={model.latent_dim}: objective "
         f"{history.final_objective:.6f} (balance {history.balance:g}) in {history.rounds} rounds, "
