@@ -108,37 +108,39 @@ def test_a_rank_that_dies_is_a_clear_error_not_a_hang(tmp_path, data):
     assert not (tmp_path / "none.pt").exists()
 
 
-def test_torchrun_fit_writes_one_checkpoint_like_a_single_process(tmp_path, data):
+def _fit_on_one_and_on_torchrun(tmp_path, data, options: list[str]) -> tuple[GPDM, GPDM, str]:
+    """``torch-gpdm fit DATA *options`` on one process and under torchrun on two: both checkpoints, and
+    the torchrun run's standard output."""
     single, shared = tmp_path / "single.pt", tmp_path / "shared.pt"
-    options = ["--latent-dim", "2", "--inducing", "12", "--rounds", "3"]
     app = [sys.executable, "-m", "torch_gpdm.app", "fit", str(data), *options]
     subprocess.run([*app, "--out", str(single)], check=True, capture_output=True, timeout=240)
     run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
                           "-m", "torch_gpdm.app", "fit", str(data), *options, "--out", str(shared)],
                          capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stderr[-2000:]
-    assert "on 2 processes" in run.stdout
-    one, two = GPDM.load(single), GPDM.load(shared)
+    return GPDM.load(single), GPDM.load(shared), run.stdout
+
+
+def _same_parameters(one: GPDM, two: GPDM) -> None:
     for name, value in one.state_dict().items():
         torch.testing.assert_close(two.state_dict()[name], value, rtol=1e-6, atol=1e-6, msg=name)
+
+
+def test_torchrun_fit_writes_one_checkpoint_like_a_single_process(tmp_path, data):
+    one, two, stdout = _fit_on_one_and_on_torchrun(tmp_path, data, ["--latent-dim", "2", "--inducing", "12",
+                                                                   "--rounds", "3"])
+    assert "on 2 processes" in stdout
+    _same_parameters(one, two)
 
 
 def test_torchrun_fit_with_early_stopping_keeps_the_single_process_round(tmp_path, data):
-    single, shared = tmp_path / "single.pt", tmp_path / "shared.pt"
-    options = ["--latent-dim", "2", "--inducing", "12", "--rounds", "10", "--early-stopping", "2", "1"]
-    app = [sys.executable, "-m", "torch_gpdm.app", "fit", str(data), *options]
-    subprocess.run([*app, "--out", str(single)], check=True, capture_output=True, timeout=240)
-    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-                          "-m", "torch_gpdm.app", "fit", str(data), *options, "--out", str(shared)],
-                         capture_output=True, text=True, timeout=240)
-    assert run.returncode == 0, run.stderr[-2000:]
-    assert "on 2 processes" in run.stdout and "kept round" in run.stdout
-    one, two = GPDM.load(single), GPDM.load(shared)
+    one, two, stdout = _fit_on_one_and_on_torchrun(tmp_path, data, ["--latent-dim", "2", "--inducing", "12",
+                                                                   "--rounds", "10", "--early-stopping", "2", "1"])
+    assert "on 2 processes" in stdout and "kept round" in stdout
     assert one.metadata["fit"]["stopped_early"]  # the case being tested: a stop, and an earlier round kept
     assert two.metadata["fit"]["best_round"] == one.metadata["fit"]["best_round"] < one.metadata["fit"]["rounds"]
     assert [r for r, _ in two.metadata["fit"]["validation"]] == [r for r, _ in one.metadata["fit"]["validation"]]
-    for name, value in one.state_dict().items():
-        torch.testing.assert_close(two.state_dict()[name], value, rtol=1e-6, atol=1e-6, msg=name)
+    _same_parameters(one, two)
 
 
 def test_exact_models_and_impossible_shards_are_refused(tmp_path):
