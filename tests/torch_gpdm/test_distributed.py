@@ -108,6 +108,19 @@ def test_a_rank_that_dies_is_a_clear_error_not_a_hang(tmp_path, data):
     assert not (tmp_path / "none.pt").exists()
 
 
+def test_a_rank_that_cannot_reach_the_others_is_a_clear_error():
+    # rank 1 of 2, and no rank 0 listening at the address: the store's connection times out
+    env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(_free_port()), "WORLD_SIZE": "2",
+           "RANK": "1"}
+    code = ("from torch_gpdm.distributed import DistributedError, init_from_environment\n"
+            "try:\n    init_from_environment(timeout_s=2)\n"
+            "except DistributedError as error:\n    print(error)\n    raise SystemExit(4)\n")
+    ran = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert ran.returncode == 4, ran.stderr[-2000:]
+    assert "rank 1 of 2 could not join the process group at 127.0.0.1:" in ran.stdout
+    assert "check that every rank was started" in ran.stdout
+
+
 def _fit_on_one_and_on_torchrun(tmp_path, data, options: list[str]) -> tuple[GPDM, GPDM, str]:
     """``torch-gpdm fit DATA *options`` on one process and under torchrun on two: both checkpoints, and
     the torchrun run's standard output."""
