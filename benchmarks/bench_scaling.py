@@ -40,6 +40,7 @@ import torch
 
 from torch_gpdm import GPDM, EarlyStopping, ReconstructionError, fit
 from torch_gpdm.datasets import load_bat_csv, load_cmu35, synthetic_bat_flight
+from torch_gpdm.gauge import latent_rms
 from torch_gpdm.validation import hide_channels
 
 from _common import SHARED_DATA, emit, require
@@ -143,14 +144,13 @@ def noise_sd(kernel) -> float:
 
 
 def hold(kernel, values: dict[str, float | None]) -> None:
-    """Keep ``kernel``'s parameters ``values`` (name -> value, ``None``: where it starts) where they are during
-    a fit, by zeroing their gradient (autograd fits only: the exact model's hand-written gradient ignores it)."""
+    """Set ``kernel``'s parameters ``values`` (name -> value, ``None``: where it starts) and keep them there
+    during a fit (``Kernel.fix``)."""
     with torch.no_grad():
         for name, value in values.items():
             if value is not None:
                 kernel.log_params[kernel.names.index(name)] = math.log(value)
-    free = torch.tensor([name not in values for name in kernel.names], dtype=kernel.log_params.dtype)
-    kernel.log_params.register_hook(lambda grad: grad * free)
+    kernel.fix(*values)
 
 
 def converge(label: str, sequences: list[np.ndarray], inducing: int | None, rounds: int, tol: float,
@@ -160,7 +160,7 @@ def converge(label: str, sequences: list[np.ndarray], inducing: int | None, roun
     errors and both kernels' noise standard deviations are recorded, with the clock stopped. ``early``
     ``(every, patience)``: early stopping on another held-out flight (its time counts), and the kept model
     scored on the first. ``hold_dynamics``: the dynamics kernel's hyperparameters stay at their initial
-    values; ``observation_noise``: the observation noise is held at this standard deviation (sparse only)."""
+    values; ``observation_noise``: the observation noise is held at this standard deviation."""
     flight = held_out_flight() if score_rounds or early else None
     stopper = None
     if early:
@@ -186,7 +186,7 @@ def converge(label: str, sequences: list[np.ndarray], inducing: int | None, roun
                 scores.append({"round": round_index + 1, "fit_seconds": round(elapsed, 1),
                                "objective": round(objective, 1), "observation_noise_sd": noise_sd(model.obs_kernel),
                                "dynamics_noise_sd": noise_sd(model.dyn_kernel),
-                               "latent_rms": round(float(model.X.detach().pow(2).mean().sqrt()), 3),
+                               "latent_rms": round(latent_rms(model), 3),
                                **held_out_errors(model, flight)})
                 paused += time.perf_counter() - stop
 
@@ -258,9 +258,9 @@ def main() -> None:
                         help="with --converge: check the model on another held-out flight every EVERY rounds and "
                              "stop after PATIENCE checks without a better one (torch_gpdm.EarlyStopping)")
     parser.add_argument("--hold-dynamics", action="store_true",
-                        help="with --converge (sparse): hold the dynamics kernel's hyperparameters where they start")
+                        help="with --converge: hold the dynamics kernel's hyperparameters where they start")
     parser.add_argument("--observation-noise", type=float, metavar="SD",
-                        help="with --converge (sparse): hold the observation noise at this standard deviation")
+                        help="with --converge: hold the observation noise at this standard deviation")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.fit and not args.real:
@@ -271,8 +271,8 @@ def main() -> None:
         parser.error("--score-rounds goes with --converge (a held-out synthetic flight)")
     if args.early_stopping and (not args.converge or min(args.early_stopping) < 1):
         parser.error("--early-stopping EVERY PATIENCE goes with --converge, both >= 1")
-    if (args.hold_dynamics or args.observation_noise is not None) and (not args.converge or args.exact):
-        parser.error("--hold-dynamics and --observation-noise go with --converge and the sparse model")
+    if (args.hold_dynamics or args.observation_noise is not None) and not args.converge:
+        parser.error("--hold-dynamics and --observation-noise go with --converge")
     if args.observation_noise is not None and not args.observation_noise > 0:
         parser.error(f"--observation-noise must be > 0, got {args.observation_noise}")
     if any(r < 1 for r in args.score_rounds):

@@ -54,15 +54,26 @@ class Kernel(nn.Module):
             raise ValueError(
                 f"{type(self).__name__} takes {len(self.names)} parameters {self.names}, got {log_params.numel()}"
             )
-        unknown = set(fixed) - set(self.names)
+        self.log_params = nn.Parameter(log_params)
+        self.fixed: tuple[str, ...] = ()
+        self.fix(*fixed)
+
+    def fix(self, *names: str) -> None:
+        """Keep the parameters ``names`` (besides those already fixed) where they are in every fit: their
+        gradient is zero, under autograd and in the exact model's hand-written gradient alike. Not saved
+        in checkpoints (a kernel's fixed parameters are its constructor's)."""
+        unknown = set(names) - set(self.names)
         if unknown:
             raise ValueError(f"cannot fix unknown parameters {sorted(unknown)}; {type(self).__name__} has {self.names}")
-        self.log_params = nn.Parameter(log_params)
-        self.fixed = tuple(fixed)
-        if fixed:
-            # Fixed entries keep a zero gradient, so every optimiser leaves them where they are.
-            free = torch.tensor([n not in fixed for n in self.names], dtype=dtype, device=device)
-            self.register_buffer("free_mask", free, persistent=False)
+        if not names:
+            return
+        first = not self.fixed
+        self.fixed = tuple(n for n in self.names if n in self.fixed or n in names)
+        # Fixed entries keep a zero gradient, so every optimiser leaves them where they are.
+        free = torch.tensor([n not in self.fixed for n in self.names], dtype=self.log_params.dtype,
+                            device=self.log_params.device)
+        self.register_buffer("free_mask", free, persistent=False)
+        if first:  # one hook, reading the current mask
             self.log_params.register_hook(lambda grad: grad * self.free_mask)
 
     @property

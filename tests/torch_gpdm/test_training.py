@@ -128,6 +128,24 @@ def test_fit_without_w_updates_keeps_w():
     assert model.log_w.requires_grad  # restored after the fit
 
 
+@pytest.mark.parametrize("inducing", [None, 12])  # the exact fit's hand-written gradient, and autograd
+def test_parameters_fixed_after_construction_stay_put_and_the_rest_move(inducing):
+    sequences, _, _ = ref.circle_cycle(4, lengths=(40,), D=6)
+    model = GPDM(sequences, 2, inducing=inducing)
+    model.dyn_kernel.fix("beta", "gamma")
+    model.obs_kernel.fix("beta")
+    assert model.obs_kernel.fixed == ("amp", "beta")  # amp was fixed by the constructor: both now
+    dyn0, obs0 = model.dyn_kernel.log_params.detach().clone(), model.obs_kernel.log_params.detach().clone()
+    check_fit(model, fit(model, rounds=3, iterations=5))
+    dyn, obs = model.dyn_kernel.log_params.detach(), model.obs_kernel.log_params.detach()
+    held = [model.dyn_kernel.names.index(n) for n in ("beta", "gamma")]
+    free = [i for i in range(dyn.numel()) if i not in held]
+    assert torch.equal(dyn[held], dyn0[held]) and not torch.equal(dyn[free], dyn0[free])
+    assert torch.equal(obs[1:], obs0[1:]) and obs[0] != obs0[0]  # [gamma, amp, beta]: gamma alone moves
+    with pytest.raises(ValueError, match="cannot fix unknown parameters"):
+        model.obs_kernel.fix("lengthscale")
+
+
 @pytest.mark.parametrize("update_w", [True, False])
 @pytest.mark.parametrize("inducing", [None, 12])
 def test_learned_w_moves_and_the_objective_falls(update_w, inducing):
